@@ -131,6 +131,14 @@ class ControlLoop:
         self.adaptation.start_trial(rows, x_m, surface_m)
         self.lifecycle.arm(rows, surface_m, target_m, homed=homed)
 
+    def warm(self) -> None:
+        """Cache warming before the next cycle (controller.timer): the source's dry run.
+        Changes no output; a failing source is counted (`source_errors`), never raised."""
+        try:
+            self.source.warm()
+        except Exception:  # noqa: BLE001 (the same rule as in step: the loop goes on)
+            self.source_errors += 1
+
     def _source_output(self) -> tuple[Value, Value]:
         """(raw label, valid) from the source; invalid for a non-finite or unknown output."""
         src = self.source

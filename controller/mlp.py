@@ -520,6 +520,7 @@ class MlpSource(SubtaskSource):
         self._runner = _Runner(model, batch, blocked=self.batch_invariant)
         self._bad_left = np.zeros(batch, dtype=np.int64)  # cycles until a bad sample leaves
         self._single = batch == 1
+        self._ran = False  # B = 1: the last update ran the model (what `warm` may repeat)
         self._n_in = model.n_inputs
         self._idle = np.zeros(N_CLASSES, dtype=np.float32)
         self._idle[IDLE] = 1.0
@@ -546,6 +547,7 @@ class MlpSource(SubtaskSource):
             and math.isfinite(_one(obs.f_h_n))
         ):
             self._bad_left[0] = self.window.length
+        self._ran = False
         left = int(self._bad_left[0])
         if left > 0:
             self._bad_left[0] = left - 1
@@ -559,8 +561,16 @@ class MlpSource(SubtaskSource):
             self.raw[0] = IDLE
             return
         probs = self._runner.run(self.window.view().reshape(1, self._n_in))
+        self._ran = True
         self.probs[0] = probs[0]
         self.raw[0] = probs[0].argmax()
+
+    def warm(self) -> None:
+        """The forward pass on the current window into the runner's scratch buffers: the
+        weights and the code path come back into cache; probs, raw and valid are untouched.
+        Only on a window the last update ran the model on (full, never a non-finite sample)."""
+        if self._ran:
+            self._runner.run(self.window.view().reshape(1, self._n_in))
 
     def _update_batch(self, bad: np.ndarray) -> None:
         x = self.window.view().reshape(self.raw.size, self._n_in)
@@ -581,6 +591,7 @@ class MlpSource(SubtaskSource):
     def reset(self, rows: np.ndarray | slice = slice(None)) -> None:
         self.window.reset(rows)
         self._bad_left[rows] = 0
+        self._ran = False
         self.probs[rows] = self._idle
         self.raw[rows] = IDLE
         self.valid[rows] = True

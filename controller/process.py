@@ -73,6 +73,7 @@ class ControllerConfig:
     trial: TrialSettings = field(default_factory=TrialSettings)
     max_cycles: int = 0  # stop after this many cycles (benchmarks); 0 = run until told
     status_period_s: float = 0.1
+    warm_cache: bool = True  # the classifier's dry run before each cycle (controller.timer)
 
     def validate(self) -> None:
         check_rate(self.rate_hz)
@@ -153,7 +154,11 @@ class Controller:
             scalar=True,  # one row on Python scalars: see controller.xp
         )
         self.stream = StreamWriter(stream_name(self.data_dir))
-        self.timer = CycleTimer(1.0 / cfg.rate_hz, time_scale=cfg.time_scale)
+        self.timer = CycleTimer(
+            1.0 / cfg.rate_hz,
+            time_scale=cfg.time_scale,
+            warm=(lambda: self.loop.warm()) if cfg.warm_cache else None,
+        )
         self._inbox: deque[_Request] = deque()
         self._stop = threading.Event()
         self._signalled = False  # set by the signal handler (no lock), read by the loop
@@ -449,7 +454,14 @@ class Controller:
         """This cycle's robot state (robot-paced: blocks until the packet), or None."""
         try:
             if self.robot.paces_loop:
-                st = self.robot.read_state(timeout_s=self._state_timeout_s)
+                self.timer.prepare()
+                # The timeout runs from the last packet's arrival, not from now (a warming
+                # sleep must not push the fault past 3 periods), but leaves the robot half a
+                # period after a stall of this process (on a VM, the host can take the CPU).
+                wait = self._state_timeout_s
+                if self.timer.cycles:
+                    wait = max(0.5 / self.rate_hz, wait - self.timer.since_start_s())
+                st = self.robot.read_state(timeout_s=wait)
                 self.timer.mark()
             else:
                 self.timer.wait()

@@ -91,6 +91,10 @@ class SubtaskSource(ABC):
     def reset(self, rows: np.ndarray | slice = slice(None)) -> None:  # noqa: B027 (optional hook)
         """A new trial starts in these rows (sources with memory clear it)."""
 
+    def warm(self) -> None:  # noqa: B027 (optional hook)
+        """A dry run of `update`'s heavy part on data already held, changing no output
+        (controller.timer: cache warming before the cycle's input arrives)."""
+
     def describe(self) -> dict[str, object]:
         """What the status block and trial metadata say about this source."""
         return {"source": self.name}

@@ -8,6 +8,15 @@ a packet started the cycle. `computing()` marks when the cycle's input has arriv
 lateness, and whether it missed its deadline (finished after the next cycle should have
 started). Loop code never sleeps itself.
 
+Cache warming: with a `warm` callback the timer wakes `warm_lead_ns` before each cycle's start
+(self-paced) or before the next packet is due (robot-paced, `prepare()`), runs the callback and
+then waits as before. A loop that sleeps most of its period comes back to caches that the rest
+of the machine (on a VM, other guests on the same core) has filled with its own data; a dry run
+of the cycle's heaviest step (the classifier on the last window, `ControlLoop.warm`) just
+before the input arrives brings its weights and code back. Measured here it took the 500 Hz
+loop's compute p99 from about 210 us to 135 us (docs/architecture.md). The callback's own time
+is outside the cycle's compute time: it works on data that is already there, never the input.
+
 Tests drive it with a fake clock (`clock_ns` and `sleep_ns` arguments).
 """
 
@@ -20,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 HISTORY = 4096  # cycles kept for the rolling statistics
+PHASE_TRACK_CYCLES = 16  # robot-paced: late this many cycles in a row -> follow the robot
 
 
 def _sleep_ns(ns: int) -> None:
@@ -56,12 +66,18 @@ class CycleTimer:
         sleep_ns: Callable[[int], None] = _sleep_ns,
         spin_ns: int = 150_000,
         time_scale: float = 1.0,
+        warm: Callable[[], None] | None = None,
+        warm_lead_ns: int = 300_000,
     ) -> None:
         if period_s <= 0 or time_scale <= 0:
             raise ValueError("period and time scale must be positive")
+        if warm_lead_ns < 0 or spin_ns < 0:
+            raise ValueError("spin and warm lead must be >= 0")
         self.period_ns = int(round(period_s * 1e9 / time_scale))
         self.rate_hz = 1.0 / period_s
         self._clock, self._sleep, self._spin = clock_ns, sleep_ns, spin_ns
+        self.warm = warm
+        self.warm_lead_ns = warm_lead_ns
         self._next = 0  # scheduled start of the next cycle
         self.start_ns = 0  # start of the current cycle
         self.compute_start_ns = 0  # when its input arrived
@@ -69,15 +85,22 @@ class CycleTimer:
         self.compute_ns = 0
         self.cycles = 0
         self.missed = 0
+        self._late_run = 0  # robot-paced: packets in a row that came late
+        self._late_min = 0  # the smallest delay among them, ns
         self._compute = np.zeros(HISTORY)
         self._late = np.zeros(HISTORY)
 
     def wait(self) -> int:
         """Sleep until the next scheduled start; returns the start time (ns)."""
         now = self._clock()
-        if self._next == 0:
+        first = self._next == 0
+        if first:
             self._next = now
         target = self._next
+        if self.warm is not None and not first:
+            self._sleep_until(target - self.warm_lead_ns, now)
+            self.warm()
+            now = self._clock()
         if target - now > self._spin:
             self._sleep(target - now - self._spin)
         now = self._clock()
@@ -85,12 +108,46 @@ class CycleTimer:
             now = self._clock()
         return self._begin(now, target)
 
+    def _sleep_until(self, t_ns: int, now: int) -> None:
+        if t_ns > now:
+            self._sleep(t_ns - now)
+
+    def prepare(self) -> None:
+        """Robot-paced loops, before waiting for the next packet: with a `warm` callback,
+        sleep until `warm_lead_ns` before the packet is due (the schedule of `mark`) and
+        warm. Without a callback, or before the first packet, nothing."""
+        if self.warm is None or self.cycles == 0:
+            return
+        self._sleep_until(self._next - self.warm_lead_ns, self._clock())
+        self.warm()
+
+    def since_start_s(self) -> float:
+        """Seconds since the current cycle started (robot-paced: since its packet arrived)."""
+        return (self._clock() - self.start_ns) / 1e9
+
     def mark(self) -> int:
-        """A robot packet started this cycle (robot-paced loops)."""
+        """A robot packet started this cycle (robot-paced loops).
+
+        The schedule follows the robot's phase: a packet earlier than expected moves it earlier
+        at once (a packet is never early, only the rest of the path late), and when every one
+        of PHASE_TRACK_CYCLES packets in a row is late, the robot's clock has moved (it slipped
+        after a stall, or its crystal runs slow) and the schedule moves by the smallest of
+        those delays. Lateness is then this process's (and the link's) delay, and a missed
+        deadline means the command left after the next state was due."""
         now = self._clock()
-        if self._next == 0:
+        if self._next == 0 or now < self._next:
             self._next = now
-        return self._begin(now, self._next)
+        scheduled = self._next
+        late = now - scheduled
+        if late > 0:
+            self._late_min = min(self._late_min, late) if self._late_run else late
+            self._late_run += 1
+            if self._late_run >= PHASE_TRACK_CYCLES:
+                scheduled += self._late_min
+                self._late_run = 0
+        else:
+            self._late_run = 0
+        return self._begin(now, scheduled)
 
     def _begin(self, now: int, scheduled: int) -> int:
         self.start_ns = self.compute_start_ns = now

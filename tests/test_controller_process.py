@@ -293,6 +293,7 @@ def test_bench_loop_json_contract(robot: str) -> None:
     assert 0.0 <= data["missed_fraction"] <= 1.0
     assert data["lost"] == 0 and data["torn"] == 0 and data["records_read"] >= 1000
     assert data["trials"] >= 1 and "gc" in data["os"]
+    assert data["warm"] is True  # the controller's default (--no-warm to compare)
 
 
 def test_a_burst_of_sigterms_stops_the_controller(tmp_path: Path) -> None:

@@ -129,6 +129,20 @@ def test_invalid_source_falls_back_to_contact_parameters_ramped(mode: str) -> No
     assert loop.b.tolist() == [200.0, 200.0] and loop.alpha.tolist() == [1.0, 1.0]
 
 
+def test_a_source_that_fails_its_warm_run_is_counted_and_the_loop_goes_on() -> None:
+    class BadWarm(OracleSource):
+        def warm(self) -> None:
+            raise RuntimeError("broken")
+
+    loop = make_loop(["C1"], BadWarm(1))
+    run(loop, 10)
+    loop.warm()
+    loop.warm()
+    assert loop.source_errors == 2
+    run(loop, 10)  # and the next cycles run as before
+    assert loop.source_errors == 2
+
+
 def test_invalid_source_on_distance_rows_blends_toward_contact_values() -> None:
     src = Flaky(2, "unknown truth")
     loop = make_loop(["T2", "T3"], src)  # start 0.1, surface 0.3: x = 0.1 is progress 0

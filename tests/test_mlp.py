@@ -316,6 +316,48 @@ def test_a_non_finite_sample_invalidates_the_row_while_in_the_window(batch: int)
         assert valid[1:].all()  # other rows never see it
 
 
+class Warmed(MlpSource):
+    """The real-time source with its cache-warming dry run after every update (as the
+    controller's timer calls it before each cycle); counts the runs that happened."""
+
+    def __init__(self, *a: Any) -> None:
+        super().__init__(*a)
+        self.runs = 0
+        inner = self._runner.run
+
+        def counted(x: np.ndarray) -> np.ndarray:
+            self.runs += 1
+            return inner(x)
+
+        self._runner.run = counted  # type: ignore[method-assign]
+
+    def update(self, obs: Observation) -> None:
+        super().update(obs)
+        before = (self.probs.copy(), self.raw.copy(), self.valid.copy())
+        runs = self.runs
+        self.warm()
+        self.warm_runs = getattr(self, "warm_runs", 0) + self.runs - runs
+        for got, want in zip((self.probs, self.raw, self.valid), before, strict=True):
+            assert np.array_equal(got, want)  # the dry run changes no output
+
+
+def test_warm_changes_nothing_and_skips_windows_not_fully_finite() -> None:
+    m = model_from_bytes(model_bytes(11))
+    rng = np.random.default_rng(12)
+    sig = rng.normal(size=(1, 300, 3)) * STD + MEAN
+    sig[0, 150, 1] = np.inf  # a bad sample: windows 150..209 hold it
+    plain = run_source(MlpSource(m, 1), sig)
+    src = Warmed(m, 1)
+    warmed = run_source(src, sig)
+    for got, want in zip(warmed, plain, strict=True):
+        assert np.array_equal(got, want)  # bit for bit: the dry run leaves no trace
+    # ran on full, finite windows only: cycles 59..149 and 210..299
+    assert src.warm_runs == (150 - 59) + (300 - 210)
+    batch = MlpSource(m, 2, batch_invariant=True)
+    batch.warm()  # studies never warm: nothing to do for a batch
+    assert (batch.raw == IDLE).all()
+
+
 def test_describe_names_the_model() -> None:
     m = model_from_bytes(model_bytes(10), "m.phm")
     d = MlpSource(m, 1).describe()

@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -579,6 +579,82 @@ def test_peer_rules_step_by_step(stepped: Controller) -> None:
 
 
 # --- the driver against the real peer process ------------------------------------------------
+
+
+def _run_peer_against(
+    peer: RobotPeer, answer: Callable[[int, StatePacket], float | None], n: int,
+    delay_s: float = 0.0,
+) -> list[StatePacket]:  # fmt: skip
+    """peer.run() in a thread, this thread the controller: HELLO, then n states, each
+    answered (after delay_s) with answer(i, state) unless that is None."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((HOST, 0))
+    sock.settimeout(2.0)
+    stop = threading.Event()
+    period_us = int(round(1e6 / peer.config.rate_hz))
+    sock.sendto(SessionPacket(HELLO, 0, period_us).pack(), peer.address)
+    runner = threading.Thread(target=peer.run, args=(stop.is_set,), daemon=True)
+    runner.start()
+    states: list[StatePacket] = []
+    try:
+        for i in range(n):
+            state = decode(sock.recv(256))
+            assert isinstance(state, StatePacket)
+            states.append(state)
+            v = answer(i, state)
+            if v is not None:
+                if delay_s:
+                    time.sleep(delay_s)
+                sock.sendto(CommandPacket(i + 1, state.seq, v, PHASE.ARMED, 0).pack(), peer.address)
+    finally:
+        stop.set()
+        runner.join(timeout=5)
+        sock.close()
+    assert not runner.is_alive()
+    return states
+
+
+def _ramp(i: int, state: StatePacket) -> float:
+    return 0.01 * (i % 7) - 0.02
+
+
+def test_peer_run_gives_the_numbers_of_step() -> None:
+    """run() sends each state at its cycle's start and steps the plant once the answer is in;
+    the states are those of step() (receive, plant, send at once) under the same commands."""
+    cfg = PeerConfig(rate_hz=100.0, robot=SimRobotConfig(participant="fast"))
+    with RobotPeer(cfg) as peer:
+        live = _run_peer_against(peer, _ramp, 80)
+        assert peer.stats.late_commands == 0 and peer.stats.watchdog_faults == 0
+    with RobotPeer(cfg) as peer:
+        ctl = Controller(peer)
+        try:
+            ctl.send(SessionPacket(HELLO, 0, 10_000).pack())
+            stepped = [ctl.step()]
+            for i in range(1, 80):
+                state = stepped[-1]
+                ctl.send(CommandPacket(i, state.seq, _ramp(i - 1, state), PHASE.ARMED, 0).pack())
+                stepped.append(ctl.step())
+        finally:
+            ctl.sock.close()
+    assert [s.seq for s in live] == [s.seq for s in stepped]
+    for a, b in zip(live, stepped, strict=True):
+        assert (a.x_m, a.v_mps, a.v_cmd_mps, a.f_int_n, a.t_s) == (
+            b.x_m, b.v_mps, b.v_cmd_mps, b.f_int_n, b.t_s,
+        )  # fmt: skip
+    # the commands moved the robot: the check above compared something
+    assert len({round(s.v_cmd_mps, 6) for s in live}) >= 5
+
+
+def test_peer_run_late_answers_keep_the_watchdog_fed() -> None:
+    """Answers that come after the quarter-period guard are applied a cycle later (counted
+    late), still feed the watchdog, and never fault the robot."""
+    cfg = PeerConfig(rate_hz=100.0, robot=SimRobotConfig(participant="fast"))
+    with RobotPeer(cfg) as peer:
+        states = _run_peer_against(peer, lambda i, s: 0.01, 40, delay_s=0.0085)
+        assert peer.stats.late_commands > 10
+        assert peer.stats.watchdog_faults == 0
+    assert all(s.fault == FAULT_NONE for s in states)
+    assert states[-1].v_cmd_mps == pytest.approx(0.01)
 
 
 def test_closed_loop_with_the_peer_process(start_peer: type[PeerProcess]) -> None:

@@ -3,13 +3,20 @@
 `RobotPeer` runs a `SimRobot` (one-row plant) paced by time.monotonic targets (k periods after
 the start, never drifting), speaks the phrilab UDP robot protocol (controller.drivers.udp,
 docs/robot-protocol.md) and, optionally, emulates the two ATI Net F/T boxes, serviced from the
-same loop (no threads). Each cycle:
+same loop (no threads). Each cycle (`step()`):
 
 1. take the newest valid COMMAND from the controller (HELLO / BYE handled as they come);
 2. watchdog: `watchdog_cycles` cycles in a row without a new COMMAND -> FAULT_COMMAND_TIMEOUT;
 3. apply v_ref, or, when faulted or without a controller, brake to 0 at `brake_mps2`;
 4. advance the plant one cycle, measure;
 5. Net F/T boxes (if any) send their record, then the STATE goes to the controller.
+
+`run()` does the same steps in the order a real robot's interface does them: at the cycle's
+start it sends the state measured at the end of the last cycle (5), then waits for the
+controller's answer until a quarter period before the next start (1), and only then does its
+own work (2-4) for the next state. The numbers are those of `step()`; what changes is that the
+state leaves on time, and that the plant's work no longer sits between the state and the
+controller's cycle (with both on one CPU it filled the caches the controller then missed).
 
 Faults latch until a COMMAND with FLAG_RESET and v_ref = 0 (a new HELLO clears a command
 timeout too: the old controller is gone).
@@ -22,6 +29,7 @@ timeout too: the old controller is gone).
 from __future__ import annotations
 
 import math
+import select
 import socket
 import time
 import zlib
@@ -32,6 +40,7 @@ from typing import Final
 
 import numpy as np
 
+from controller.drivers.base import RobotState
 from controller.drivers.netft_emulator import NetFTEmulator
 from controller.drivers.sim import SimRobot, SimRobotConfig
 from controller.drivers.udp import (
@@ -65,6 +74,9 @@ _U32: Final = 0xFFFF_FFFF
 _RECV_BUFFER_BYTES: Final = 256
 MAX_DRAIN: Final = 256  # datagrams handled per cycle at most
 TIMING_WINDOW_S: Final = 60.0  # cycle periods kept for the timing summary
+# run(): the controller's answer is awaited until this fraction of a period before the next
+# cycle starts; the rest of the period is for the plant's step.
+ANSWER_GUARD: Final = 0.25
 # The boxes run on the robot's cycle clock: a period a hair shorter than the robot's makes
 # every cycle's service() due (exact equality would lose records to rounding).
 _BOX_RATE_MARGIN: Final = 1e-6
@@ -188,6 +200,9 @@ class RobotPeer:
         self._limited = False
         self._seq = 0
         self._t_robot_s = 0.0  # robot cycle clock: seq * period
+        self._state: RobotState | None = None  # measured by the last _advance, to send
+        self._braking = False
+        self._answered = -1  # the state seq the last applied COMMAND answered
         self._forces_int = [0.0] * 6
         self._forces_h = [0.0] * 6
         n = max(2, int(TIMING_WINDOW_S * cfg.rate_hz))
@@ -297,10 +312,12 @@ class RobotPeer:
         more than a period late resynchronises the targets to now (counted in stats.slips):
         the robot's clock slips rather than bursting cycles to catch up.
         """
-        if self._sock is None:
+        sock = self._sock
+        if sock is None:
             raise RuntimeError("sim robot peer is not open")
         period = self.period_s
         ring = self._starts.size
+        self._advance(self._receive(sock))  # the first state
         t0 = clock()
         k = 0
         while not should_stop():
@@ -313,20 +330,43 @@ class RobotPeer:
             if late > period:
                 self.stats.slips += 1
                 t0, k, late = now, 0, 0.0
+                target = now
             i = self.stats.cycles % ring
             self._starts[i] = now
             self._late[i] = late
-            self.step()
+            self._send(sock)
+            got = self._await_answer(sock, target + period * (1.0 - ANSWER_GUARD), clock)
+            self._advance(got)
             k += 1
         return self.stats
 
+    def _await_answer(
+        self, sock: socket.socket, deadline: float, clock: Callable[[], float]
+    ) -> bool:
+        """Take datagrams until a COMMAND answers the state just sent, or the deadline;
+        True when any new COMMAND was applied (what the watchdog counts)."""
+        got = False
+        rlist = [sock]
+        while True:
+            got = self._receive(sock) or got
+            if got and self._answered == self._seq:
+                return True
+            remaining = deadline - clock()
+            if remaining <= 0:
+                return got
+            select.select(rlist, [], [], remaining)
+
     def step(self) -> None:
-        """One robot cycle (see the module docstring)."""
+        """One robot cycle (see the module docstring), all at once."""
         sock = self._sock
         if sock is None:
             raise RuntimeError("sim robot peer is not open")
+        self._advance(self._receive(sock))
+        self._send(sock)
+
+    def _advance(self, got: bool) -> None:
+        """Watchdog, command (or braking), one plant step and its measurement."""
         stats = self.stats
-        got = self._receive(sock)
         if self._armed:
             if got:
                 self._missed = 0
@@ -345,12 +385,20 @@ class RobotPeer:
             v = self._v_ref
             braking = False
         self._v_apply = v
+        self._braking = braking
         robot.show(self._phase)
         robot.send_command(v)
-        state = robot.read_state()
-        self._seq = seq = (self._seq + 1) & _U32
+        self._state = robot.read_state()
+        self._seq = (self._seq + 1) & _U32
         stats.cycles += 1
         self._t_robot_s = stats.cycles * self.period_s
+
+    def _send(self, sock: socket.socket) -> None:
+        """The Net F/T records (if any), then the STATE of the last `_advance`."""
+        state = self._state
+        if state is None:
+            return
+        stats = self.stats
         f_int, f_h = state.f_int_n, state.f_h_n
         boxes = self.boxes
         if boxes is not None:
@@ -364,13 +412,13 @@ class RobotPeer:
         client = self._client
         if client is None:
             return
-        status = STATUS_SIM | (STATUS_BRAKING if braking else 0)
+        status = STATUS_SIM | (STATUS_BRAKING if self._braking else 0)
         if self._limited:
             status |= STATUS_LIMITED
         STATE_BODY.pack_into(
-            self._out, 0, MAGIC, VERSION, STATE, seq, self._last_cmd_seq, self._period_us,
-            self._fault, status, state.truth, state.t_s, state.x_m, state.v_mps, f_int, f_h,
-            state.surface_x_m, v,
+            self._out, 0, MAGIC, VERSION, STATE, self._seq, self._last_cmd_seq,
+            self._period_us, self._fault, status, state.truth, state.t_s, state.x_m,
+            state.v_mps, f_int, f_h, state.surface_x_m, self._v_apply,
         )  # fmt: skip
         CRC.pack_into(self._out, STATE_BODY.size, zlib.crc32(self._out_crc_view))
         try:
@@ -474,6 +522,7 @@ class RobotPeer:
     def _apply(self, seq: int, ack: int, flags: int, phase: int, v: float) -> None:
         stats = self.stats
         stats.commands += 1
+        self._answered = ack
         if seq_ahead(self._seq, ack) > 0:
             stats.late_commands += 1
         self._armed = True

@@ -33,6 +33,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", choices=("sim", "udp"), default="sim")
     parser.add_argument("--model", help="classifier model file (default: random weights)")
     parser.add_argument("--condition", default="C3")
+    parser.add_argument(
+        "--no-warm", action="store_true", help="controller without cache warming (to compare)"
+    )
     parser.add_argument("--json", action="store_true")
 
 
@@ -161,7 +164,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             procs.append(peer)
             robot = f"udp://127.0.0.1:{port}"
             time.sleep(1.0)
-        ctl, client = start_controller(tmp, args.rate, "--robot", robot)
+        extra = ["--robot", robot] + (["--no-warm"] if args.no_warm else [])
+        ctl, client = start_controller(tmp, args.rate, *extra)
         procs.append(ctl)
         client.request("load_model", path=str(model))
         cond = library()[args.condition].to_dict()
@@ -233,6 +237,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "arms_refused": refused,
         "robot": args.robot,
         "model": str(model) if args.model else "random weights",
+        "warm": not args.no_warm,
         "os": granted,
         # the VM's vCPUs taken away by the host during the run (both CPUs): stalls of 1-6 ms
         "host_steal_ms": None if steal0 is None or steal1 is None else steal1 - steal0,

@@ -30,6 +30,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-seed", type=int, default=1)
     parser.add_argument("--sim-surface", type=float, default=0.20, help="surface distance, m")
     parser.add_argument("--no-realtime", action="store_true", help="do not ask the OS for RT")
+    parser.add_argument(
+        "--no-warm", action="store_true", help="no classifier dry run before each cycle"
+    )
     parser.add_argument("--cycles", type=int, default=0, help="stop after N cycles (0: never)")
 
 
@@ -45,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
         sim_seed=args.sim_seed,
         sim_surface_m=args.sim_surface,
         realtime=not args.no_realtime,
+        warm_cache=not args.no_warm,
         max_cycles=args.cycles,
     )
     return run_controller(cfg, log=lambda m: print(m, file=sys.stderr, flush=True))
