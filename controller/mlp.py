@@ -445,9 +445,9 @@ class _Runner:
                 out = self.out1[i]
                 np.dot(src, table, out=out)
                 if i < last:
-                    np.maximum(out, 0.0, out=out)
+                    np.maximum(out, _ZERO32, out=out)  # a float32 zero: no cast per call
                 src = self.h1[i]
-            _softmax_rows(self.probs)
+            _softmax_one(self.out1[-1])
             return self.probs
         head = self.x[: self.batch, : self.n_in]
         head[:] = x
@@ -479,6 +479,19 @@ def _flush_subnormals(table: np.ndarray) -> np.ndarray:
     """
     table[np.abs(table) < np.finfo(table.dtype).tiny] = 0.0
     return table
+
+
+_ZERO32 = np.float32(0.0)
+
+
+def _softmax_one(z: np.ndarray) -> None:
+    """In-place softmax of the three outputs of the B = 1 path in Python floats: a fraction
+    of the five numpy calls' cost (about 1 us against 3.4 us)."""
+    a, b, c = z.tolist()
+    top = max(a, b, c)
+    ea, eb, ec = math.exp(a - top), math.exp(b - top), math.exp(c - top)
+    total = ea + eb + ec
+    z[:] = (ea / total, eb / total, ec / total)
 
 
 def _softmax_rows(z: np.ndarray) -> None:
