@@ -3,10 +3,17 @@ refused with a reason, and released again. The PM QoS request is read back from 
 
 from __future__ import annotations
 
+import importlib.util
+import json
+import math
 import os
 import struct
+import subprocess
+import sys
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from controller import realtime
@@ -77,3 +84,58 @@ def test_real_cpu_resume_latency_read_back() -> None:
     finally:
         realtime.release_realtime()
     assert path.read_text().strip() == (before if before != "n/a" else "0")
+
+
+# --- benchmarks/host_jitter.py: what the machine takes from the loop's CPU -------------------
+
+
+def _host_jitter() -> Any:
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "host_jitter.py"
+    spec = importlib.util.spec_from_file_location("host_jitter", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_host_jitter_finds_the_period_of_periodic_gaps() -> None:
+    hj = _host_jitter()
+    rng = np.random.default_rng(3)
+    period_ns = 2_500_000  # 400 Hz, as on this VM's host
+    periodic = np.arange(400) * period_ns + 123_456 + rng.normal(0, 30_000, 400).astype(np.int64)
+    noise = rng.integers(0, 400 * period_ns, 150)
+    times = np.sort(np.concatenate([periodic, noise]))
+    period, conc = hj.dominant_period_ms(times)
+    assert period == pytest.approx(2.5)  # the shortest of 2.5, 5, 7.5, 10 ... that align
+    assert conc > 0.6
+    assert hj.phase_concentration(periodic, 2.5e6) > 0.9
+    assert hj.phase_concentration(noise, 2.5e6) < 0.2  # no period: phases spread out
+    assert hj.phase_concentration(np.zeros(0, dtype=np.int64), 2.5e6) == 0.0
+
+
+def test_host_jitter_summary_counts_what_it_was_given() -> None:
+    hj = _host_jitter()
+    gaps = np.array([[0, 20_000], [2_500_000, 100_000], [5_000_000, 100_000], [7_000_000, 30_000]])
+    out = hj.summarize(gaps, 2.0, 40_000)
+    assert out["gaps"] == 4 and out["gaps_per_s"] == 2.0 and out["long_gaps"] == 2
+    assert out["stolen_fraction"] == pytest.approx(250_000 / 1e9 / 2.0)
+    assert out["gap_us"]["max"] == 100.0 and out["gap_us"]["p50"] == pytest.approx(65.0)
+    empty = hj.summarize(np.zeros((0, 2), dtype=np.int64), 1.0, 40_000)
+    assert empty["gaps"] == 0 and math.isnan(empty["gap_us"]["p99"])
+
+
+def test_host_jitter_runs_on_this_machine() -> None:
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "host_jitter.py"
+    out = subprocess.run(
+        [sys.executable, str(script), "--seconds", "0.3", "--json"],
+        capture_output=True, text=True, timeout=60, check=True,
+    )  # fmt: skip
+    data = json.loads(out.stdout)
+    assert data["seconds"] == pytest.approx(0.3, abs=0.05)
+    assert data["cpu"] in os.sched_getaffinity(0) and data["gaps"] >= 0
+    assert 0.0 <= data["stolen_fraction"] < 1.0
+    bad = subprocess.run(
+        [sys.executable, str(script), "--seconds", "-1"], capture_output=True, text=True,
+        timeout=60,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "seconds must be" in bad.stderr
