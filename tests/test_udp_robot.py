@@ -625,6 +625,9 @@ def test_peer_run_gives_the_numbers_of_step() -> None:
     with RobotPeer(cfg) as peer:
         live = _run_peer_against(peer, _ramp, 80)
         assert peer.stats.late_commands == 0 and peer.stats.watchdog_faults == 0
+        timing = peer.timing()  # the cycle starts run() recorded: periods of 10 ms
+        assert timing.cycles >= 80 and 9_000 < timing.period_p50_us < 11_000
+        assert timing.period_max_us < 1e6 and timing.late_p50_us < 5_000
     with RobotPeer(cfg) as peer:
         ctl = Controller(peer)
         try:

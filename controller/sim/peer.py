@@ -206,6 +206,7 @@ class RobotPeer:
         self._forces_int = [0.0] * 6
         self._forces_h = [0.0] * 6
         n = max(2, int(TIMING_WINDOW_S * cfg.rate_hz))
+        self._timed = 0  # cycle starts recorded by run()
         self._starts = np.zeros(n)  # cycle start times (monotonic s), ring
         self._late = np.zeros(n)  # start - target, s, ring
 
@@ -274,6 +275,7 @@ class RobotPeer:
             self.close()
             raise
         self.stats = PeerStats()
+        self._timed = 0
         return self
 
     def close(self) -> None:
@@ -331,9 +333,10 @@ class RobotPeer:
                 self.stats.slips += 1
                 t0, k, late = now, 0, 0.0
                 target = now
-            i = self.stats.cycles % ring
+            i = self._timed % ring
             self._starts[i] = now
             self._late[i] = late
+            self._timed += 1
             self._send(sock)
             got = self._await_answer(sock, target + period * (1.0 - ANSWER_GUARD), clock)
             self._advance(got)
@@ -430,10 +433,10 @@ class RobotPeer:
 
     def timing(self) -> PeerTiming:
         """Period and lateness percentiles over the last TIMING_WINDOW_S of cycles."""
-        n = min(self.stats.cycles, self._starts.size)
+        n = min(self._timed, self._starts.size)
         if n < 2:
             return PeerTiming(n, *(math.nan,) * 6)
-        i = self.stats.cycles % self._starts.size
+        i = self._timed % self._starts.size
         starts = np.concatenate([self._starts[i:], self._starts[:i]])[-n:]
         late = np.concatenate([self._late[i:], self._late[:i]])[-n:]
         periods = np.diff(starts) * 1e6
