@@ -131,7 +131,7 @@ def test_host_jitter_runs_on_this_machine() -> None:
         capture_output=True, text=True, timeout=60, check=True,
     )  # fmt: skip
     data = json.loads(out.stdout)
-    assert data["seconds"] == pytest.approx(0.3, abs=0.05)
+    assert 0.3 <= data["seconds"] < 0.6  # spun to the end (plus the last gap)
     assert data["cpu"] in os.sched_getaffinity(0) and data["gaps"] >= 0
     assert 0.0 <= data["stolen_fraction"] < 1.0
     bad = subprocess.run(
