@@ -276,15 +276,21 @@ def test_udp_peer_killed_mid_trial_faults_the_trial_with_zero_command(tmp_path: 
 
 
 @pytest.mark.parametrize("robot", ["sim", "udp"])
-def test_bench_loop_json_contract(robot: str) -> None:
+def test_bench_loop_json_contract(robot: str, tmp_path: Path) -> None:
     """`phrilab bench loop --json` (the issue's keys) on a short real run: a controller process,
     the UDP peer for `udp`, a stream reader in a third process that saw every record."""
+    records = tmp_path / "cycles.npz"
     out = subprocess.run(
         [sys.executable, "-m", "phrilab", "bench", "loop", "--rate", "500", "--seconds", "3",
-         "--robot", robot, "--json"],
+         "--robot", robot, "--json", "--records", str(records)],
         capture_output=True, text=True, timeout=120, check=True,
     )  # fmt: skip
     data = json.loads(out.stdout)
+    kept = np.load(records)
+    assert kept["compute"].size == data["records_read"]  # every cycle the reader saw
+    assert np.all(np.diff(kept["seq"]) == 1) and np.all(np.diff(kept["t_s"]) > 0)
+    pct = np.percentile(kept["compute"], [50, 99])
+    assert pct.tolist() == pytest.approx([data["compute_us"]["p50"], data["compute_us"]["p99"]])
     assert data["rate_hz"] == 500.0 and data["robot"] == robot
     assert 1000 <= data["cycles"] <= 2500  # about 3 s at 500 Hz
     for key in ("compute_us", "lateness_us"):

@@ -36,6 +36,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-warm", action="store_true", help="controller without cache warming (to compare)"
     )
+    parser.add_argument(
+        "--records",
+        type=Path,
+        help="also save every cycle's compute_us, lateness_us, t_s and seq here (.npz)",
+    )
     parser.add_argument("--json", action="store_true")
 
 
@@ -65,6 +70,10 @@ def random_model(path: Path, rate_hz: float, seed: int = 0) -> Path:
     return write_model(path, data)
 
 
+# record field -> name in the reader's file (and in --records)
+_KEPT = {"compute_us": "compute", "lateness_us": "late", "t_s": "t_s", "seq": "seq"}
+
+
 def _reader(name: str, seconds: float, out: str) -> None:
     """Another process: read every record of the stream for `seconds`; save timings."""
     import numpy as np  # noqa: PLC0415
@@ -72,7 +81,7 @@ def _reader(name: str, seconds: float, out: str) -> None:
     from controller.stream import StreamReader  # noqa: PLC0415
 
     reader = StreamReader(name, start="newest")
-    compute, late = [], []
+    kept: dict[str, list[Any]] = {field: [] for field in _KEPT.values()}
     lost = torn = 0
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -80,13 +89,12 @@ def _reader(name: str, seconds: float, out: str) -> None:
         lost += chunk.lost
         torn += chunk.torn
         if chunk.records.size:
-            compute.append(chunk.records["compute_us"].copy())
-            late.append(chunk.records["lateness_us"].copy())
+            for key, field in _KEPT.items():
+                kept[field].append(chunk.records[key].copy())
         time.sleep(0.002)
     np.savez(
         out,
-        compute=np.concatenate(compute) if compute else np.zeros(0),
-        late=np.concatenate(late) if late else np.zeros(0),
+        **{f: np.concatenate(v) if v else np.zeros(0) for f, v in kept.items()},
         lost=lost,
         torn=torn,
     )
@@ -205,6 +213,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         steal1 = _steal_ms()
         client.request("shutdown")
         data = np.load(out)
+        if args.records is not None:
+            np.savez(args.records, **{f: data[f] for f in _KEPT.values()})
     finally:
         for i, p in enumerate(reversed(procs)):  # the controller (shut down above), the peer
             if i > 0 and p.poll() is None:
@@ -245,6 +255,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.records is not None and not args.records.parent.is_dir():
+        print(f"phrilab bench loop: --records: no directory {args.records.parent}", file=sys.stderr)
+        return 2
     out = measure(args)
     if args.json:
         print(json.dumps(out))
