@@ -92,12 +92,8 @@ def _reader(name: str, seconds: float, out: str) -> None:
             for key, field in _KEPT.items():
                 kept[field].append(chunk.records[key].copy())
         time.sleep(0.002)
-    np.savez(
-        out,
-        **{f: np.concatenate(v) if v else np.zeros(0) for f, v in kept.items()},
-        lost=lost,
-        torn=torn,
-    )
+    arrays: dict[str, Any] = {f: np.concatenate(v) if v else np.zeros(0) for f, v in kept.items()}
+    np.savez(out, lost=lost, torn=torn, **arrays)
 
 
 def _wait_for(predicate: Any, timeout_s: float, what: str) -> Any:
@@ -214,7 +210,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         client.request("shutdown")
         data = np.load(out)
         if args.records is not None:
-            np.savez(args.records, **{f: data[f] for f in _KEPT.values()})
+            kept: dict[str, Any] = {f: data[f] for f in _KEPT.values()}
+            np.savez(args.records, **kept)
     finally:
         for i, p in enumerate(reversed(procs)):  # the controller (shut down above), the peer
             if i > 0 and p.poll() is None:
