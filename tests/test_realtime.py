@@ -89,13 +89,17 @@ def test_real_cpu_resume_latency_read_back() -> None:
 # --- benchmarks/host_jitter.py: what the machine takes from the loop's CPU -------------------
 
 
-def _host_jitter() -> Any:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "host_jitter.py"
-    spec = importlib.util.spec_from_file_location("host_jitter", path)
+def _bench_script(name: str) -> Any:
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _host_jitter() -> Any:
+    return _bench_script("host_jitter")
 
 
 def test_host_jitter_finds_the_period_of_periodic_gaps() -> None:
@@ -139,3 +143,38 @@ def test_host_jitter_runs_on_this_machine() -> None:
         timeout=60,
     )  # fmt: skip
     assert bad.returncode == 2 and "seconds must be" in bad.stderr
+
+
+def test_cycle_pattern_finds_the_position_a_rhythm_hits(tmp_path: Path) -> None:
+    """Synthetic cycles at 500 Hz: the first 10 s have every 5th cycle (position 3) slow, as a
+    400 Hz rhythm phase-locked onto the compute window does; the next 10 s are slow at random."""
+    cp = _bench_script("cycle_pattern")
+    rng = np.random.default_rng(2)
+    n = 10_000
+    seq = np.arange(100, 100 + n)
+    t = seq / 500.0
+    compute = rng.normal(75, 5, n)
+    first = t - t[0] < 10
+    compute[first & (seq % 5 == 3)] += 120
+    random_slow = ~first & (rng.random(n) < 0.03)
+    compute[random_slow] += 120
+    rows = cp.pattern(compute, seq, t, period=5, threshold_us=150, window_s=10)
+    assert [r["t_s"] for r in rows] == [0.0, 10.0] and sum(r["cycles"] for r in rows) == n
+    locked, spread = rows
+    assert locked["locked"] and locked["slow_by_position"] == [0, 0, 0, 1000, 0]
+    assert not spread["locked"] and spread["slow"] == int(random_slow.sum())
+    assert min(spread["slow_by_position"]) > 0.1 * spread["slow"]
+    assert locked["p99_us"] > 190 and spread["p99_us"] > 190
+    path = tmp_path / "cycles.npz"
+    np.savez(path, compute=compute, seq=seq, t_s=t, late=np.zeros(n))
+    out = subprocess.run(
+        [sys.executable, str(cp.__file__), str(path), "--json"],
+        capture_output=True, text=True, timeout=60, check=True,
+    )  # fmt: skip
+    assert [w["locked"] for w in json.loads(out.stdout)["windows"]] == [True, False]
+    (tmp_path / "junk.npz").write_bytes(b"not numpy")
+    bad = subprocess.run(
+        [sys.executable, str(cp.__file__), str(tmp_path / "junk.npz")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "not a bench loop records file" in bad.stderr
