@@ -13,9 +13,10 @@ Cache warming: with a `warm` callback the timer wakes `warm_lead_ns` before each
 then waits as before. A loop that sleeps most of its period comes back to caches that the rest
 of the machine (on a VM, other guests on the same core) has filled with its own data; a dry run
 of the cycle's heaviest step (the classifier on the last window, `ControlLoop.warm`) just
-before the input arrives brings its weights and code back. Measured here it took the 500 Hz
-loop's compute p99 from about 210 us to 135 us (docs/architecture.md). The callback's own time
-is outside the cycle's compute time: it works on data that is already there, never the input.
+before the input arrives brings its weights and code back. Measured here (one process, 500 Hz)
+it took the compute p90 from 173 us to 67 us and p99 from 211 us to 135 us (docs/architecture.md).
+The callback's own time is outside the cycle's compute time: it works on data that is already
+there, never the input. Periods under twice the lead (fast simulations) are not warmed.
 
 Tests drive it with a fake clock (`clock_ns` and `sleep_ns` arguments).
 """
@@ -76,7 +77,9 @@ class CycleTimer:
         self.period_ns = int(round(period_s * 1e9 / time_scale))
         self.rate_hz = 1.0 / period_s
         self._clock, self._sleep, self._spin = clock_ns, sleep_ns, spin_ns
-        self.warm = warm
+        # A period under twice the lead (a simulation run faster than real time) leaves no
+        # idle time for the caches to go cold in: no warming, no CPU spent on it.
+        self.warm = warm if self.period_ns >= 2 * warm_lead_ns else None
         self.warm_lead_ns = warm_lead_ns
         self._next = 0  # scheduled start of the next cycle
         self.start_ns = 0  # start of the current cycle

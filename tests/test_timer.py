@@ -116,6 +116,21 @@ def test_warm_runs_once_per_cycle_before_the_start_and_outside_the_compute_time(
     assert all(abs(g - PERIOD_NS) <= 1 * US for g in gaps)
 
 
+def test_no_warming_when_the_period_leaves_no_idle_time() -> None:
+    fake = FakeClock()
+    calls: list[int] = []
+    fast = CycleTimer(
+        0.002, clock_ns=fake.clock, sleep_ns=fake.sleep, time_scale=5.0,
+        warm=lambda: calls.append(1), warm_lead_ns=300 * US,
+    )  # fmt: skip
+    assert fast.warm is None  # 400 us periods
+    for _ in range(5):
+        run_cycle(fast, fake, 50 * US)
+    assert calls == []
+    real_time = timer(fake, warm=lambda: calls.append(1), warm_lead_ns=300 * US)
+    assert real_time.warm is not None  # 2 ms periods
+
+
 def test_warm_longer_than_its_lead_makes_the_start_late_not_the_compute() -> None:
     fake = FakeClock()
     t = timer(fake, warm=lambda: fake.advance(500 * US), warm_lead_ns=300 * US)
