@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.channel import ChannelClient, ChannelError
+from phrilab.benches import stop_process
 
 
 def wait_for(predicate: Callable[[], Any], timeout_s: float = 20.0, what: str = "it") -> Any:
@@ -55,10 +56,5 @@ def controller_process(data_dir: Path, *extra: str) -> Iterator[subprocess.Popen
         yield proc
     finally:
         if proc.poll() is None:  # still running: stop it here, and it must stop cleanly
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            assert proc.returncode in (0, -signal.SIGTERM), log_path.read_text()
+            code = stop_process(proc, signal.SIGTERM, timeout_s=15)
+            assert code in (0, -signal.SIGTERM), log_path.read_text()

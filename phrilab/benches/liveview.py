@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -133,6 +132,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
 
     from controller.conditions import library  # noqa: PLC0415
     from controller.errors import InputError  # noqa: PLC0415
+    from phrilab.benches import stop_process  # noqa: PLC0415
     from phrilab.benches.loop import _wait_for, random_model, start_controller  # noqa: PLC0415
     from phrilab.browser import chromium_path, launch  # noqa: PLC0415
     from server.liveview import PLOTS, LiveView  # noqa: PLC0415
@@ -190,11 +190,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                 browser.close()
         client.request("shutdown")
     finally:
-        try:
-            ctl.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            ctl.kill()
-            ctl.wait()
+        stop_process(ctl, None, timeout_s=15)
         shutil.rmtree(tmp, ignore_errors=True)
     return {
         "rate_hz": args.rate,

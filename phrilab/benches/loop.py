@@ -18,6 +18,7 @@ import contextlib
 import json
 import multiprocessing
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -25,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from phrilab.benches import stop_process
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -214,12 +217,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             np.savez(args.records, **kept)
     finally:
         for i, p in enumerate(reversed(procs)):  # the controller (shut down above), the peer
-            if i > 0 and p.poll() is None:
-                p.terminate()  # the peer runs until told; SIGTERM lets it restore the OS state
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            # the peer runs until told; SIGTERM lets it restore the OS state
+            stop_process(p, signal.SIGTERM if i > 0 else None)
     compute, late = data["compute"], data["late"]
 
     def pct(a: Any) -> dict[str, float]:

@@ -110,6 +110,7 @@ def measure(cfg: PromptBenchConfig) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
     from controller.errors import InputError
+    from phrilab.benches import stop_process
     from phrilab.browser import chromium_path, launch
 
     chromium_path()  # fail early, with the fix, if it is not installed
@@ -158,12 +159,7 @@ def measure(cfg: PromptBenchConfig) -> dict[str, Any]:
             server_stats = api.get("/api/controller").json()["prompt"]
         finally:
             api.close()
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            stop_process(proc, signal.SIGINT, timeout_s=30)
             log.close()
 
     def page_ns(ms: float | None) -> float | None:
