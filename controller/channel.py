@@ -287,6 +287,15 @@ class ChannelClient:
             result = reply.get("result", {})
             return result if isinstance(result, dict) else {"value": result}
 
+    def answers(self) -> bool:
+        """Whether the controller answers a ping now; False on any channel failure (none
+        listening yet, a half-written key file, a refused handshake)."""
+        try:
+            self.request("ping")
+            return True
+        except (ChannelError, OSError, ValueError):
+            return False
+
     def send_raw(self, data: bytes) -> dict[str, Any]:
         """Send raw bytes (tests of the controller's validation); the reply."""
         with self._lock:

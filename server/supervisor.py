@@ -116,12 +116,11 @@ class ControllerLaunch:
 
 def ping(data_dir: Path, timeout_s: float = 1.0) -> bool:
     """Whether a controller answers on the data dir's channel."""
+    client = ChannelClient(data_dir, timeout_s=timeout_s)  # connects on the request
     try:
-        with ChannelClient(data_dir, timeout_s=timeout_s) as client:
-            client.request("ping")
-        return True
-    except (ChannelError, OSError, ValueError):
-        return False
+        return client.answers()
+    finally:
+        client.close()
 
 
 def _exit_text(code: int) -> str:

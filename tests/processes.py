@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from controller.channel import ChannelClient, ChannelError
+from controller.channel import ChannelClient
 from phrilab.benches import stop_process
 
 
@@ -44,12 +44,10 @@ def controller_process(data_dir: Path, *extra: str) -> Iterator[subprocess.Popen
         client = ChannelClient(data_dir)
 
         def up() -> bool:
-            try:
-                client.request("ping")
+            if client.answers():
                 return True
-            except ChannelError:
-                assert proc.poll() is None, log_path.read_text()
-                return False
+            assert proc.poll() is None, log_path.read_text()
+            return False
 
         wait_for(up, 30.0, "the controller to answer")
         client.close()

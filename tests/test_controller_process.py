@@ -25,6 +25,7 @@ from controller.stream import StreamReader, stream_name
 from controller.trialfile import read_trial
 from controller.triallog import find_log
 from controller.wire import SafetyFlag, TrialPhase
+from server.supervisor import ping
 
 pytestmark = pytest.mark.slow
 
@@ -111,8 +112,12 @@ def test_command_channel_rejects_bad_commands_and_strangers(tmp_path: Path) -> N
         key_file.write_text("00" * 32)
         with pytest.raises(ChannelError, match="refused the channel key"):
             ChannelClient(tmp_path).connect()
+        assert not ping(tmp_path)  # a refused handshake is no answer
         key_file.write_text(good)
         assert key_for(tmp_path).hex() == good
+        assert client.answers() and ping(tmp_path)
+    assert not ping(tmp_path)  # the controller is gone
+    assert not ping(tmp_path / "never")  # nor was one ever there
 
 
 def test_estop_latches_until_reset(tmp_path: Path) -> None:

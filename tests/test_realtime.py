@@ -98,12 +98,8 @@ def _bench_script(name: str) -> Any:
     return module
 
 
-def _host_jitter() -> Any:
-    return _bench_script("host_jitter")
-
-
 def test_host_jitter_finds_the_period_of_periodic_gaps() -> None:
-    hj = _host_jitter()
+    hj = _bench_script("host_jitter")
     rng = np.random.default_rng(3)
     period_ns = 2_500_000  # 400 Hz, as on this VM's host
     periodic = np.arange(400) * period_ns + 123_456 + rng.normal(0, 30_000, 400).astype(np.int64)
@@ -118,7 +114,7 @@ def test_host_jitter_finds_the_period_of_periodic_gaps() -> None:
 
 
 def test_host_jitter_summary_counts_what_it_was_given() -> None:
-    hj = _host_jitter()
+    hj = _bench_script("host_jitter")
     gaps = np.array([[0, 20_000], [2_500_000, 100_000], [5_000_000, 100_000], [7_000_000, 30_000]])
     out = hj.summarize(gaps, 2.0, 40_000)
     assert out["gaps"] == 4 and out["gaps_per_s"] == 2.0 and out["long_gaps"] == 2

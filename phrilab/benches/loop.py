@@ -124,7 +124,7 @@ def start_controller(
 ) -> tuple[subprocess.Popen[bytes], Any]:
     """`phrilab controller` on data_dir (fast simulated participant) and a ChannelClient to
     it, once it answers its channel (RuntimeError after 30 s, the process killed)."""
-    from controller.channel import ChannelClient, ChannelError  # noqa: PLC0415
+    from controller.channel import ChannelClient  # noqa: PLC0415
 
     proc = subprocess.Popen(
         [sys.executable, "-m", "phrilab", "controller", "--data-dir", str(data_dir),
@@ -132,16 +132,8 @@ def start_controller(
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     client = ChannelClient(data_dir)
-
-    def ping() -> bool:
-        try:
-            client.request("ping")
-            return True
-        except ChannelError:
-            return False
-
     try:
-        _wait_for(ping, 30.0, "the controller")
+        _wait_for(client.answers, 30.0, "the controller")
     except BaseException:
         proc.kill()
         proc.wait()
