@@ -79,6 +79,9 @@ LOG_WAIT_S = 1.0
 """How long a hole waits for the trial log (flushed every 0.25 s) to catch up, s."""
 RECOVERY_ATTACH_S = 10.0
 """Recovered trials are faulted if no controller shows up to finish them within this, s."""
+FINISH_WAIT_S = 0.25
+"""A trial's last record waits at most this long for its phase event, s: the controller
+publishes a cycle's record before its events, and the reader may see one poll apart."""
 PROMPT_PRIORITY = 20
 """SCHED_FIFO priority of the threads on the prompt's path (below the controller's 40)."""
 
@@ -234,7 +237,9 @@ class Recorder:
         self._status_doc: dict[str, Any] | None = None
         self._status_at = 0.0
         self._writer_alive = False
-        self._phase_event: tuple[int, str] = (-1, "")
+        # trial id -> (code, text) of its newest phase event (a finished trial's reason)
+        self._trial_phase: dict[int, tuple[int, str]] = {}
+        self._finishing: list[tuple[int, TrialStatus, int, float]] = []  # waiting for it
         # counters
         self.records_read = 0
         self.lost = 0
@@ -436,6 +441,7 @@ class Recorder:
                 log.exception("recorder reader")
                 self._note_error(f"reader: {exc!r}")
             if stopping:
+                self._release_finished(force=True)
                 return
             time.sleep(self.poll_s)
 
@@ -482,7 +488,9 @@ class Recorder:
             if int(ev["trial_id"]) in self._open:
                 self._queue_event(ev)
             if int(ev["kind"]) == EventKind.PHASE:
-                self._phase_event = (int(ev["code"]), decode_text(bytes(ev["text"])))
+                self._trial_phase[int(ev["trial_id"])] = (
+                    int(ev["code"]), decode_text(bytes(ev["text"]))
+                )
         recs = reader.read().records
         if not len(recs):
             return
@@ -503,6 +511,7 @@ class Recorder:
         reader = self._reader
         self._reader = None
         self._writer_alive = False
+        self._release_finished(force=True)  # no more events will come for them
         if reader is not None:
             reader.close()
             log.info("recorder detached from the controller stream")
@@ -571,6 +580,7 @@ class Recorder:
             self._on_event(ev, seen_ns)
         if len(recs):
             self._on_records(recs, seen_ns)
+        self._release_finished()
         now = time.monotonic()
         if now - self._status_at >= STATUS_PERIOD_S:
             self._status_at = now
@@ -628,9 +638,25 @@ class Recorder:
                     self._open = self._open - {tid}
                     self._to_check.discard(tid)
                 self._recent.append((tid, time.monotonic()))
-                code, text = self._phase_event
+                self._finishing.append((tid, status, phase, time.monotonic()))
+
+    def _release_finished(self, force: bool = False) -> None:
+        """Finish the trials whose last record was read once their phase event is in too (its
+        text is the reason, and it is queued for the events table first: a trial that reads
+        as finished has its events stored), or after FINISH_WAIT_S, or now (`force`)."""
+        if not self._finishing:
+            return
+        now = time.monotonic()
+        waiting = []
+        for tid, status, phase, since in self._finishing:
+            code, text = self._trial_phase.get(tid, (-1, ""))
+            if code == phase or force or now - since > FINISH_WAIT_S:
                 reason = text if code == phase and text else TrialPhase(phase).name.lower()
                 self._q.put(("finish", tid, status, reason))
+                self._trial_phase.pop(tid, None)
+            else:
+                waiting.append((tid, status, phase, since))
+        self._finishing = waiting
 
     def _queue_event(self, ev: np.void) -> dict[str, Any]:
         """Queue a controller event for the events table; the row."""
@@ -671,7 +697,7 @@ class Recorder:
         t_s, seq, code, text = event["t_s"], event["seq"], event["code"], event["text"]
         value = event["value"]
         if kind is EventKind.PHASE:
-            self._phase_event = (code, text)
+            self._trial_phase[trial_id] = (code, text)
             if seq >= self._phase_seq and code != self._phase:
                 depth = value if value is not None else 0.0
                 self._phase_changed(trial_id, code, seq, t_s, self._label, depth, seen_ns, text)

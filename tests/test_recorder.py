@@ -24,6 +24,7 @@ from controller.stream import StreamWriter, stream_name
 from controller.trialfile import TrialWriter
 from controller.triallog import log_path
 from controller.wire import EVENT_DTYPE, EventKind, TrialPhase, empty_records, encode_text
+from server import recorder as recorder_module
 from server.db import make_sessionmaker
 from server.models import (
     Event,
@@ -268,6 +269,70 @@ def test_every_sample_of_the_trial_is_stored_and_the_trial_finished(
     assert all(c.event_mono_ns is not None and c.trial_id == trial_id for c in seen)
     assert listener.updates == [(trial_id, TrialStatus.RUNNING), (trial_id, TrialStatus.COMPLETED)]
     assert trial_id not in recorder.open_trials
+
+
+def _finish_text(engine: Any, trial_id: int) -> str:
+    with Session(engine) as s:
+        texts = [
+            e.text
+            for e in s.scalars(select(Event).where(Event.trial_id == trial_id))
+            if e.kind is DbEventKind.INFO and e.text.startswith("trial ")
+        ]
+    assert len(texts) == 1, texts
+    return texts[0]
+
+
+def test_a_trial_finishes_only_once_its_late_phase_event_is_in(
+    engine: Any, trial_id: int, writer: Callable[..., StreamWriter],
+    make_recorder: Callable[..., Recorder], monkeypatch: pytest.MonkeyPatch,
+) -> None:  # fmt: skip
+    """The controller publishes a cycle's record before its events, and the reader may see
+    them a poll apart: the trial's last record waits for its phase event (the reason, and a
+    finished trial has its events stored)."""
+    monkeypatch.setattr(recorder_module, "FINISH_WAIT_S", 30.0)
+    w = writer()
+    recorder = make_recorder()
+    recorder.start()
+    wait_for(lambda: recorder.attached)
+    recorder.open_trial(trial_id, None)
+    recs = script(trial_id)
+    evs = phase_events(recs)
+    w.write_many(recs)
+    w.write_events(evs[:-1])  # everything but DONE's event
+    wait_for(lambda: trial_row(engine, trial_id).status is TrialStatus.RUNNING)
+    recorder.sync()
+    time.sleep(0.2)  # many polls
+    assert finished(engine, trial_id) is None
+    last = evs[-1:].copy()
+    last["text"] = encode_text("done: retracted 6.0 mm")
+    w.write_events(last)
+    done = wait_for(lambda: finished(engine, trial_id))
+    assert done.status is TrialStatus.COMPLETED
+    assert _finish_text(engine, trial_id) == "trial completed: done: retracted 6.0 mm"
+    with Session(engine) as s:
+        codes = [e.code for e in s.scalars(select(Event).where(Event.trial_id == trial_id))
+                 if e.kind is DbEventKind.PHASE]  # fmt: skip
+    assert codes == [code for _, code in PHASES]
+
+
+def test_a_trial_whose_phase_event_never_comes_finishes_after_the_wait(
+    engine: Any, trial_id: int, writer: Callable[..., StreamWriter],
+    make_recorder: Callable[..., Recorder], monkeypatch: pytest.MonkeyPatch,
+) -> None:  # fmt: skip
+    monkeypatch.setattr(recorder_module, "FINISH_WAIT_S", 0.3)
+    w = writer()
+    recorder = make_recorder()
+    recorder.start()
+    wait_for(lambda: recorder.attached)
+    recorder.open_trial(trial_id, None)
+    recs = script(trial_id)
+    w.write_many(recs)
+    w.write_events(phase_events(recs)[:-1])
+    started = time.monotonic()
+    done = wait_for(lambda: finished(engine, trial_id))
+    assert time.monotonic() - started >= 0.3
+    assert done.status is TrialStatus.COMPLETED and done.n_samples == DONE_AT + 1
+    assert _finish_text(engine, trial_id) == "trial completed: done"  # the phase's name
 
 
 @pytest.mark.parametrize("with_log", [True, False], ids=["log-fills-the-hole", "gap-recorded"])
