@@ -172,9 +172,10 @@ class Study:
         rec["alpha"] = np.where(contact, 0.85, 1.0)
         rec["depth_m"] = drilled
         rec["energy_j"] = np.cumsum(np.abs(rec["f_h_n"] * v)) * dt
-        logits = rng.normal(0, 0.3, (n, 3)) + np.stack(
-            [~contact & (t < 0.5), ~contact & (t >= 0.5), contact], axis=1
-        ) * 4.0
+        logits = (
+            rng.normal(0, 0.3, (n, 3))
+            + np.stack([~contact & (t < 0.5), ~contact & (t >= 0.5), contact], axis=1) * 4.0
+        )
         p = np.exp(logits) / np.exp(logits).sum(axis=1, keepdims=True)
         rec["p_idle"], rec["p_driving"], rec["p_contact"] = p[:, 0], p[:, 1], p[:, 2]
         rec["compute_us"] = rng.normal(45, 6, n)
@@ -203,6 +204,7 @@ def codec_figures(study: Study, n_trials: int = 12) -> list[dict[str, Any]]:
 
     pieces = [p.tobytes() for i in range(min(n_trials, study.n_trials)) for p in study.pieces(i)]
     raw_bytes = sum(len(p) for p in pieces)
+
     def shuffled(p: bytes) -> bytes:  # byte-plane transpose, as blosc does
         return np.frombuffer(p, np.uint8).reshape(-1, 144).T.tobytes()
 
@@ -264,18 +266,29 @@ def _make_trials(sessionmaker: Any, n_trials: int) -> list[int]:
 
     with sessionmaker() as session:
         protocol = Protocol(
-            name="bench", conditions=[{"name": "C1"}], repetitions=n_trials,
-            order_policy=OrderPolicy.SHARED, seed=0,
-        )  # fmt: skip
+            name="bench",
+            conditions=[{"name": "C1"}],
+            repetitions=n_trials,
+            order_policy=OrderPolicy.SHARED,
+            seed=0,
+        )
         study_session = StudySession(
-            participant=Participant(code="B01"), protocol=protocol,
-            condition_order=["C1"] * n_trials, order_seed=0, order_inputs={},
-        )  # fmt: skip
+            participant=Participant(code="B01"),
+            protocol=protocol,
+            condition_order=["C1"] * n_trials,
+            order_seed=0,
+            order_inputs={},
+        )
         trials = [
-            Trial(session=study_session, slot=i, condition_name="C1", condition={"name": "C1"},
-                  target_depth_m=0.005)
+            Trial(
+                session=study_session,
+                slot=i,
+                condition_name="C1",
+                condition={"name": "C1"},
+                target_depth_m=0.005,
+            )
             for i in range(n_trials)
-        ]  # fmt: skip
+        ]
         session.add_all(trials)
         session.commit()
         return [t.id for t in trials]

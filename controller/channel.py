@@ -198,7 +198,7 @@ class ChannelServer:
             reply: dict[str, Any] = {"id": cmd.id, "ok": True, "result": result}
         except PhrilabError as exc:
             reply = {"id": rid, "ok": False, "error": str(exc)}
-        except Exception as exc:  # noqa: BLE001 (a handler bug must not kill the channel)
+        except Exception as exc:  # a handler bug must not kill the channel
             reply = {"id": rid, "ok": False, "error": f"internal error: {exc!r}"}
         self._send(conn, reply)
         return True

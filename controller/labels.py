@@ -217,8 +217,8 @@ def onset_report(
         truth = rec["truth"]
         err: dict[str, float | None] = {}
         for name, code in (("driving", DRIVING), ("contact", CONTACT)):
-            hit = np.flatnonzero(truth >= code) if code == DRIVING else np.flatnonzero(
-                truth == code
+            hit = (
+                np.flatnonzero(truth >= code) if code == DRIVING else np.flatnonzero(truth == code)
             )
             if not hit.size:
                 continue

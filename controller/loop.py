@@ -136,7 +136,7 @@ class ControlLoop:
         Changes no output; a failing source is counted (`source_errors`), never raised."""
         try:
             self.source.warm()
-        except Exception:  # noqa: BLE001 (the same rule as in step: the loop goes on)
+        except Exception:  # the same rule as in step: the loop goes on
             self.source_errors += 1
 
     def _source_output(self) -> tuple[Value, Value]:

@@ -397,7 +397,7 @@ def signals_from_records(rec: np.ndarray) -> TrialSignals:
     """The analysed part of a trial's records (controller.wire.RECORD_DTYPE): from the start
     to the target depth (RETRACT), as the paper's recordings end there, with the ground-truth
     labels when the trial has them (the simulation), else the processed labels."""
-    from controller.wire import TrialPhase  # noqa: PLC0415
+    from controller.wire import TrialPhase
 
     reached = np.flatnonzero(rec["phase"] >= TrialPhase.TARGET)
     if reached.size:
@@ -414,7 +414,7 @@ def signals_from_records(rec: np.ndarray) -> TrialSignals:
 
 def read_trial_file(path: Path) -> TrialSignals:
     """A phrilab trial file (`.phtrial`), see signals_from_records."""
-    from controller.trialfile import read_trial  # noqa: PLC0415
+    from controller.trialfile import read_trial
 
     return signals_from_records(read_trial(path).records)
 

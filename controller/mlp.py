@@ -113,8 +113,11 @@ def encode_model(
         "classes": list(NAMES),
         "normalisation": {
             "transform": transform,
-            **({"scale": [float(x) for x in np.asarray(scale, dtype=float)]}
-               if scale is not None else {}),
+            **(
+                {"scale": [float(x) for x in np.asarray(scale, dtype=float)]}
+                if scale is not None
+                else {}
+            ),
             "mean": [float(x) for x in np.asarray(mean, dtype=float)],
             "std": [float(x) for x in np.asarray(std, dtype=float)],
         },
@@ -319,7 +322,6 @@ def feature_transform(x: np.ndarray, transform: str, scale: np.ndarray | None) -
     if transform == "asinh" and scale is not None:
         return np.arcsinh(np.asarray(x, dtype=np.float64) / scale)
     raise InputError(f"unknown feature transform {transform!r} (or no scale for asinh)")
-
 
 
 @dataclass(frozen=True, eq=False)
@@ -543,9 +545,7 @@ class MlpSource(SubtaskSource):
         if self._single:
             self._update_one(obs)
             return
-        fresh_bad = ~(
-            np.isfinite(obs.v_mps) & np.isfinite(obs.f_int_n) & np.isfinite(obs.f_h_n)
-        )
+        fresh_bad = ~(np.isfinite(obs.v_mps) & np.isfinite(obs.f_int_n) & np.isfinite(obs.f_h_n))
         bad_left = self._bad_left
         if fresh_bad.any():
             bad_left[fresh_bad] = self.window.length

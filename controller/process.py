@@ -89,7 +89,7 @@ class ControllerConfig:
 
 def make_robot(cfg: ControllerConfig) -> RobotDriver:
     if cfg.robot == "sim":
-        from controller.drivers.sim import SimRobot, SimRobotConfig  # noqa: PLC0415
+        from controller.drivers.sim import SimRobot, SimRobotConfig
 
         return SimRobot(
             SimRobotConfig(
@@ -101,7 +101,7 @@ def make_robot(cfg: ControllerConfig) -> RobotDriver:
                 seed=cfg.sim_seed,
             )
         )
-    from controller.drivers.udp import UdpRobot, parse_udp_url  # noqa: PLC0415
+    from controller.drivers.udp import UdpRobot, parse_udp_url
 
     return UdpRobot(parse_udp_url(cfg.robot, rate_hz=cfg.rate_hz))
 
@@ -109,7 +109,7 @@ def make_robot(cfg: ControllerConfig) -> RobotDriver:
 def make_sensors(cfg: ControllerConfig) -> tuple[ForceSensor, ForceSensor] | None:
     if cfg.sensors == "sim":
         return None
-    from controller.drivers.netft import NetFTSensor, parse_netft_url  # noqa: PLC0415
+    from controller.drivers.netft import NetFTSensor, parse_netft_url
 
     inter, human = parse_netft_url(cfg.sensors)
     return NetFTSensor(inter), NetFTSensor(human)
@@ -249,7 +249,7 @@ class Controller:
         return req.result
 
     def _load_model(self, path: str) -> dict[str, Any]:
-        from controller.mlp import load_model  # noqa: PLC0415 (numpy only)
+        from controller.mlp import load_model  # numpy only
 
         model = load_model(path, rate_hz=self.rate_hz)
         digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
@@ -263,7 +263,7 @@ class Controller:
             self.event(EventKind.COMMAND, text=cmd.type)
         except PhrilabError as exc:
             req.error = str(exc)
-        except Exception as exc:  # noqa: BLE001 (a command bug must not stop the loop)
+        except Exception as exc:  # a command bug must not stop the loop
             req.error = f"internal error applying {cmd.type}: {exc!r}"
             self.event(EventKind.FAULT, text=req.error)
         finally:
@@ -284,7 +284,7 @@ class Controller:
             return OracleSource(1), None
         if source == "rules":
             return RulesSource(1, self.rate_hz), None
-        from controller.mlp import MlpSource  # noqa: PLC0415
+        from controller.mlp import MlpSource
 
         assert model is not None
         entry = self._models[model]

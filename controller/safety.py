@@ -125,9 +125,9 @@ class Safety:
         stopped = (self.latched & _STOP) != 0
         self.v_ref = xp.where(out | stopped, 0.0, cmd)
         # Energy into the port; non-finite rows add nothing (and raise no warning).
-        self.energy_j = self.energy_j + xp.where(finite, f_int, 0.0) * xp.where(
-            finite, v, 0.0
-        ) * self.dt
+        self.energy_j = (
+            self.energy_j + xp.where(finite, f_int, 0.0) * xp.where(finite, v, 0.0) * self.dt
+        )
         self.flags = (
             self.latched
             | clamped * _VELOCITY

@@ -83,8 +83,14 @@ class ContactLoop:
             raise InputError(
                 "k_h + k_e must be > 0: without stiffness the Contact loop has a pole at s = 0"
             )
-        for name, value in (("m_kg", m), ("alpha", alpha), ("robot_bandwidth_rad_s", a),
-                            ("robot_delay_s", tau), ("human", human), ("env", env)):
+        for name, value in (
+            ("m_kg", m),
+            ("alpha", alpha),
+            ("robot_bandwidth_rad_s", a),
+            ("robot_delay_s", tau),
+            ("human", human),
+            ("env", env),
+        ):
             object.__setattr__(self, name, value)
 
     @property
@@ -178,9 +184,7 @@ def critical_damping(
     else:
         raise InputError("D-subdivision and the argument principle disagree above b*")
     f_hz = min((w for b, w in crossings if b == b_star), key=lambda w: w) / (2 * math.pi)
-    stable = tuple(
-        (edges[i], edges[i + 1]) for i in range(len(counts)) if counts[i] == 0
-    )
+    stable = tuple((edges[i], edges[i + 1]) for i in range(len(counts)) if counts[i] == 0)
     return CriticalDamping(
         b_critical_nspm=float(b_star),
         frequency_hz=float(f_hz),
@@ -247,15 +251,27 @@ def plot_stability_map(
     for ax, alpha, colour in zip(axes, (1.0, loop.alpha), ("#4c8bd6", "#e08a3c"), strict=True):
         case = dataclasses.replace(loop, alpha=alpha)
         stable = stability_map(case, b, m)
-        ax.pcolormesh(b, m, stable.astype(float), shading="nearest",
-                      cmap=ListedColormap(["white", colour]), vmin=0.0, vmax=1.0)
+        ax.pcolormesh(
+            b,
+            m,
+            stable.astype(float),
+            shading="nearest",
+            cmap=ListedColormap(["white", colour]),
+            vmin=0.0,
+            vmax=1.0,
+        )
         b_star = critical_damping_curve(case, m, b_range)
         ax.plot(b_star, m, "k-", lw=1.5, label="b*")
         if m.min() <= loop.m_kg <= m.max():
             b0 = critical_damping_curve(case, [loop.m_kg], b_range)[0]
             if np.isfinite(b0):
-                ax.plot([b0], [loop.m_kg], "ko", ms=5,
-                        label=f"b* = {b0:.0f} N s/m at m = {loop.m_kg:g} kg")
+                ax.plot(
+                    [b0],
+                    [loop.m_kg],
+                    "ko",
+                    ms=5,
+                    label=f"b* = {b0:.0f} N s/m at m = {loop.m_kg:g} kg",
+                )
         name = "IOAC" if alpha == 1.0 else "FOAC"
         ax.set_title(f"{name} (alpha = {alpha:.2f})")
         ax.set_xlabel("b [N s/m]")
@@ -297,8 +313,9 @@ def _tuple(name: str, value: object, parts: tuple[str, ...]) -> tuple[float, ...
         raise InputError(f"{name} must be ({', '.join(parts)}) (got {value!r})")
     items = tuple(value)
     if len(items) != len(parts):
-        raise InputError(f"{name} must be ({', '.join(parts)}): {len(parts)} numbers "
-                         f"(got {len(items)})")
+        raise InputError(
+            f"{name} must be ({', '.join(parts)}): {len(parts)} numbers (got {len(items)})"
+        )
     return tuple(_nonneg(f"{name}.{p}", v) for p, v in zip(parts, items, strict=True))
 
 
@@ -376,9 +393,11 @@ def _winding(loop: ContactLoop, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarra
     # arg Q0 -> (2 + alpha) pi / 2 through its three continuous factors.
     w1, alpha = w[-1], loop.alpha
     ma = loop.m_kg * w1**alpha
-    phi0 = (0.5 * math.pi + math.atan2(w1, loop.robot_bandwidth_rad_s)
-            + np.arctan2(ma * math.sin(0.5 * math.pi * alpha), b + ma * math.cos(0.5 * math.pi
-                                                                                 * alpha)))
+    phi0 = (
+        0.5 * math.pi
+        + math.atan2(w1, loop.robot_bandwidth_rad_s)
+        + np.arctan2(ma * math.sin(0.5 * math.pi * alpha), b + ma * math.cos(0.5 * math.pi * alpha))
+    )
     q0 = b * c_part[-1] + c_part[-1] * loop.m_kg * w1**alpha * np.exp(0.5j * math.pi * alpha)
     tail = (0.5 * (2 + alpha) * math.pi - phi0) - np.angle(q[:, -1] / q0)
     n = 0.5 * (2 + alpha) - (delta + tail) / math.pi
@@ -434,8 +453,9 @@ def _d_subdivision(
     im = h(w).imag
     out = []
     for i in np.nonzero(np.signbit(im[:-1]) != np.signbit(im[1:]))[0]:
-        wk = brentq(lambda x: float(h(np.array([x]))[0].imag), w[i], w[i + 1], xtol=1e-12,
-                    rtol=1e-14)
+        wk = brentq(
+            lambda x: float(h(np.array([x]))[0].imag), w[i], w[i + 1], xtol=1e-12, rtol=1e-14
+        )
         bk = float(-h(np.array([wk]))[0].real)
         if b_lo < bk < b_hi:
             out.append((bk, float(wk)))

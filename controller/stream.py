@@ -350,11 +350,25 @@ class StreamWriter:
         ev_offset = _round_up(rec_offset + self.capacity * rec_slot)
         total = _round_up(ev_offset + self.event_capacity * ev_slot)
         static = _STATIC.pack(
-            MAGIC, FORMAT_VERSION, schema_version, os.getpid(), time.monotonic_ns(), total,
-            _LAYOUT_OFFSET, len(layout_doc), status_offset, status_bytes,
-            rec_offset, self.dtype.itemsize, rec_slot, self.capacity,
-            ev_offset, self.event_dtype.itemsize, ev_slot, self.event_capacity,
-        )  # fmt: skip
+            MAGIC,
+            FORMAT_VERSION,
+            schema_version,
+            os.getpid(),
+            time.monotonic_ns(),
+            total,
+            _LAYOUT_OFFSET,
+            len(layout_doc),
+            status_offset,
+            status_bytes,
+            rec_offset,
+            self.dtype.itemsize,
+            rec_slot,
+            self.capacity,
+            ev_offset,
+            self.event_dtype.itemsize,
+            ev_slot,
+            self.event_capacity,
+        )
 
         self._fd, self._mm = self._create(static, layout_doc, total)
         self._rec_offset = rec_offset

@@ -94,7 +94,7 @@ class TrialWriter:
 
     def __init__(self, path: str | Path, metadata: dict[str, Any], rate_hz: float) -> None:
         self.path = Path(path)
-        self._f: IO[bytes] | None = open(self.path, "xb")  # noqa: SIM115 (kept open)
+        self._f: IO[bytes] | None = open(self.path, "xb")  # kept open
         self._f.write(_header_bytes(metadata, rate_hz))
         self.records = 0
         self.flush()

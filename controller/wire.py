@@ -245,7 +245,7 @@ def parse_command(raw: Any) -> Command:
             fields["surface_x_m"] = None
         else:
             if isinstance(surface, bool) or not isinstance(surface, int | float):
-                raise InputError(f"{where}: surface_x_m must be a number or \"detect\"")
+                raise InputError(f'{where}: surface_x_m must be a number or "detect"')
             if not (math.isfinite(surface) and -1.0 <= surface <= 2.0):
                 raise InputError(f"{where}: surface_x_m out of range: {surface!r}")
             fields["surface_x_m"] = float(surface)

@@ -32,7 +32,7 @@ def launch(playwright: Any) -> Any:
 @contextmanager
 def chromium() -> Iterator[Any]:
     """Playwright and a Chromium browser for the block; both closed afterwards."""
-    from playwright.sync_api import sync_playwright  # noqa: PLC0415 (only where a browser runs)
+    from playwright.sync_api import sync_playwright  # only where a browser runs
 
     with sync_playwright() as p:
         browser = launch(p)

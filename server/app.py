@@ -204,7 +204,7 @@ class Station(_Listener):
             callback(self)
 
     def _start_liveview(self) -> None:
-        from server.liveview import LiveView  # noqa: PLC0415 (viser only when serving)
+        from server.liveview import LiveView  # viser only when serving
 
         view = LiveView(self.data_dir, host=self.settings.host, port=self.settings.viser_port)
         try:
@@ -281,7 +281,7 @@ class Station(_Listener):
             if self.operator_hub.clients:
                 try:
                     self.operator_hub.publish(self.snapshot())
-                except Exception:  # noqa: BLE001 (the stream must go on)
+                except Exception:  # the stream must go on
                     log.exception("operator state snapshot")
 
     # ------------------------------------------------------------------ callbacks
@@ -297,7 +297,7 @@ class Station(_Listener):
         self.prompts.update(cause="controller", controller=ControllerState.DOWN)
         try:
             self.manager.note_controller_exit(reason)
-        except Exception:  # noqa: BLE001 (the database may be what failed)
+        except Exception:  # the database may be what failed
             log.exception("noting the controller's exit")
 
     def on_phase(self, change: PhaseChange) -> None:
@@ -348,7 +348,7 @@ class Station(_Listener):
     def on_trial_update(self, trial_id: int, status: Any, reason: str) -> None:
         try:
             self.manager.on_trial_update(trial_id, status, reason)
-        except Exception:  # noqa: BLE001 (the recorder's writer must go on)
+        except Exception:  # the recorder's writer must go on
             log.exception("trial %d update", trial_id)
 
     def _store_prompt(self, message: dict[str, Any]) -> None:
@@ -668,9 +668,8 @@ def serve(
         else:
             launch = sup.launch
             scale = f", time scale {launch.time_scale:g}" if launch.robot == "sim" else ""
-            what = (
-                f"{launch.robot} robot at {launch.rate_hz} Hz{scale}: {sup.state.value}"
-                + (f" (pid {sup.pid})" if sup.pid else "")
+            what = f"{launch.robot} robot at {launch.rate_hz} Hz{scale}: {sup.state.value}" + (
+                f" (pid {sup.pid})" if sup.pid else ""
             )
         announce(
             ServeInfo(

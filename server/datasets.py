@@ -175,12 +175,12 @@ def load_database(
     Labels: `best_labels` onsets, else the records' ground truth; trials with neither are
     skipped (their keys appended to `skipped`). The rate is read from the records' clock.
     """
-    from sqlalchemy import select  # noqa: PLC0415
-    from sqlalchemy.orm import selectinload  # noqa: PLC0415
+    from sqlalchemy import select
+    from sqlalchemy.orm import selectinload
 
-    from server.db import make_engine, make_sessionmaker  # noqa: PLC0415
-    from server.models import StudySession, Trial, TrialStatus, best_labels  # noqa: PLC0415
-    from server.samples import load_samples  # noqa: PLC0415
+    from server.db import make_engine, make_sessionmaker
+    from server.models import StudySession, Trial, TrialStatus, best_labels
+    from server.samples import load_samples
 
     engine = make_engine(url)
     out: list[LabelledTrial] = []
@@ -285,9 +285,7 @@ def trial_windows(
     ends = window_ends(trial, window, stride)
     sig = trial.signals
     x = np.lib.stride_tricks.sliding_window_view(sig, (window, len(FEATURES)))[:, 0]
-    return x[ends - (window - 1)].reshape(len(ends), -1).copy(), trial.labels[ends].astype(
-        np.int64
-    )
+    return x[ends - (window - 1)].reshape(len(ends), -1).copy(), trial.labels[ends].astype(np.int64)
 
 
 def check_finite(trial: LabelledTrial) -> None:
@@ -416,8 +414,7 @@ def split_trials(
     groups = sorted({group_of(t) for t in trials})
     if len(groups) < 2:
         raise InputError(
-            f"splitting by {config.split_by} needs at least 2 {config.split_by}s, got "
-            f"{len(groups)}"
+            f"splitting by {config.split_by} needs at least 2 {config.split_by}s, got {len(groups)}"
         )
     order = np.random.default_rng(config.seed).permutation(len(groups))
     n_val = min(len(groups) - 1, max(1, int(round(config.validation_fraction * len(groups)))))

@@ -67,8 +67,11 @@ class ClassMetrics:
     n: int  # samples (with a known true label)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"accuracy": self.accuracy, "f1_weighted": self.f1_weighted,
-                "confusion": self.confusion}  # fmt: skip
+        return {
+            "accuracy": self.accuracy,
+            "f1_weighted": self.f1_weighted,
+            "confusion": self.confusion,
+        }
 
 
 def classification_metrics(y_true: np.ndarray, y_pred: np.ndarray) -> ClassMetrics:
@@ -137,9 +140,7 @@ def transition_delays(
         if true is None:
             out[name] = False
             continue
-        got = first_index(processed >= code) if code == DRIVING else first_index(
-            processed == code
-        )
+        got = first_index(processed >= code) if code == DRIVING else first_index(processed == code)
         out[name] = None if got is None else (got - true) * 1000.0 / rate_hz
     return out
 
@@ -230,9 +231,9 @@ def _one_rate(trials: Sequence[LabelledTrial]) -> float:
     return rates[0]
 
 
-def process(raw: Sequence[np.ndarray], rate_hz: float, loop: LoopConfig | None = None) -> list[
-    np.ndarray
-]:
+def process(
+    raw: Sequence[np.ndarray], rate_hz: float, loop: LoopConfig | None = None
+) -> list[np.ndarray]:
     """Processed labels: each trial's raw labels through its own fresh SubtaskProcessor (the
     loop's vote and hold), all trials stepped together."""
     cfg = loop or LoopConfig(rate_hz=rate_hz)
@@ -369,8 +370,10 @@ def format_table(ev: Evaluation) -> str:
     short = [n[0].upper() for n in NAMES]
     for title, block in (("processed", ev.processed), ("raw", ev.raw)):
         lines.append(f"{ev.source}: {title} labels (%, confusion rows = actual)")
-        lines.append(f"{'condition':>10} {'accuracy':>9} {'F1':>7}   {'':>2} "
-                     + " ".join(f"{s:>6}" for s in short))  # fmt: skip
+        lines.append(
+            f"{'condition':>10} {'accuracy':>9} {'F1':>7}   {'':>2} "
+            + " ".join(f"{s:>6}" for s in short)
+        )
         for cond, m in block.items():
             for r in range(N_CLASSES):
                 head = (
@@ -382,8 +385,9 @@ def format_table(ev: Evaluation) -> str:
                 lines.append(f"{head}   {short[r]:>2} {cells}")
         lines.append("")
     lines.append("detection delay, processed label - true onset (ms)")
-    lines.append(f"{'condition':>10} {'transition':>10} {'median':>8} {'mean':>8} {'p90':>8} "
-                 f"{'misses':>6}")  # fmt: skip
+    lines.append(
+        f"{'condition':>10} {'transition':>10} {'median':>8} {'mean':>8} {'p90':>8} {'misses':>6}"
+    )
 
     def cell(x: float | None) -> str:
         return f"{x:8.1f}" if x is not None else f"{'-':>8}"
@@ -392,7 +396,6 @@ def format_table(ev: Evaluation) -> str:
     for cond, stats in rows:
         for name, s in stats.items():
             lines.append(
-                f"{cond:>10} {name:>10} {cell(s.median)} {cell(s.mean)} {cell(s.p90)} "
-                f"{s.misses:6d}"
+                f"{cond:>10} {name:>10} {cell(s.median)} {cell(s.mean)} {cell(s.p90)} {s.misses:6d}"
             )
     return "\n".join(lines)

@@ -239,9 +239,7 @@ class _Scope:
                 select(Trial.model_id).where(Trial.session_id.in_(ids))
             ),
             "software_versions": or_(
-                SoftwareVersion.id.in_(
-                    select(StudySession.software_version_id).where(sessions)
-                ),
+                SoftwareVersion.id.in_(select(StudySession.software_version_id).where(sessions)),
                 SoftwareVersion.id.in_(
                     select(Trial.software_version_id).where(Trial.session_id.in_(ids))
                 ),
@@ -335,9 +333,7 @@ class _Sink(ABC):
     """Where tables go. Subclasses write one format."""
 
     @abstractmethod
-    def table(
-        self, name: str, columns: Sequence[Column], rows: Iterable[Sequence[Any]]
-    ) -> int: ...
+    def table(self, name: str, columns: Sequence[Column], rows: Iterable[Sequence[Any]]) -> int: ...
 
     @abstractmethod
     def samples(self, trial_id: int, records: np.ndarray) -> int: ...
@@ -419,7 +415,7 @@ class _SqliteSink(_Sink):
         if not self._samples_insert:
             self._create("samples", SAMPLE_COLUMNS)
             marks = ", ".join("?" * (len(SAMPLE_COLUMNS) - 1))
-            self._samples_insert = f'INSERT INTO samples VALUES ({{trial_id}}, {marks})'
+            self._samples_insert = f"INSERT INTO samples VALUES ({{trial_id}}, {marks})"
         # The trial id is an int from the database, so formatting it into the SQL is safe.
         self.con.executemany(self._samples_insert.format(trial_id=int(trial_id)), records.tolist())
         return len(records)

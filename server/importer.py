@@ -410,9 +410,7 @@ def _check_trial_file(tf: TrialFile, entry: StudyTrial) -> None:
         raise InputError(f"{tf.path}: does not match {MANIFEST_NAME} ({'; '.join(problems)})")
 
 
-def _trial(
-    tf: TrialFile, entry: StudyTrial, session: StudySession, version_id: int
-) -> Trial:
+def _trial(tf: TrialFile, entry: StudyTrial, session: StudySession, version_id: int) -> Trial:
     meta, trailer = tf.metadata, tf.trailer
     contact = _finite(entry.onsets_s.get("contact"))
     surface = _finite(meta.get("surface_m"))

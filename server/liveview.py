@@ -102,10 +102,12 @@ def minmax_pairs(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.n
     hi = np.fmax.reduceat(values, starts, axis=0)
     # First row of each bin that holds its min (max); n where none does (all NaN).
     rows = np.arange(n)[:, None]
-    i_lo = np.minimum.reduceat(np.where(values == np.repeat(lo, counts, axis=0), rows, n),
-                               starts, axis=0)  # fmt: skip
-    i_hi = np.minimum.reduceat(np.where(values == np.repeat(hi, counts, axis=0), rows, n),
-                               starts, axis=0)  # fmt: skip
+    i_lo = np.minimum.reduceat(
+        np.where(values == np.repeat(lo, counts, axis=0), rows, n), starts, axis=0
+    )
+    i_hi = np.minimum.reduceat(
+        np.where(values == np.repeat(hi, counts, axis=0), rows, n), starts, axis=0
+    )
     lo_first = i_lo <= i_hi
     pairs = np.empty((len(starts), values.shape[1], 2))
     pairs[:, :, 0] = np.where(lo_first, lo, hi)
@@ -309,42 +311,74 @@ class PlotSpec:
 _IDLE, _DRIVING, _CONTACT = (_hex(SUBTASK_RGB[i]) for i in range(3))
 PLOTS: Final = (
     PlotSpec(
-        "forces", "Forces (N)", ("f_h", "f_int"),
-        ({"label": "F_h", "stroke": "#2ca02c", "width": 1.5},
-         {"label": "F_int", "stroke": "#d62728", "width": 1.5}),
+        "forces",
+        "Forces (N)",
+        ("f_h", "f_int"),
+        (
+            {"label": "F_h", "stroke": "#2ca02c", "width": 1.5},
+            {"label": "F_int", "stroke": "#d62728", "width": 1.5},
+        ),
     ),
     PlotSpec(
-        "velocity", "Velocity (mm/s)", ("v", "v_ref"),
-        ({"label": "v", "stroke": "#1f77b4", "width": 1.5},
-         {"label": "v_ref", "stroke": "#9467bd", "width": 1, "dash": (4, 3)}),
+        "velocity",
+        "Velocity (mm/s)",
+        ("v", "v_ref"),
+        (
+            {"label": "v", "stroke": "#1f77b4", "width": 1.5},
+            {"label": "v_ref", "stroke": "#9467bd", "width": 1, "dash": (4, 3)},
+        ),
     ),
     PlotSpec(
-        "subtask", "Class probabilities and labels",
+        "subtask",
+        "Class probabilities and labels",
         ("p_idle", "p_driving", "p_contact", "raw_label", "label"),
-        ({"label": "p Idle", "stroke": _IDLE, "width": 1, "scale": "p"},
-         {"label": "p Driving", "stroke": _DRIVING, "width": 1, "scale": "p"},
-         {"label": "p Contact", "stroke": _CONTACT, "width": 1, "scale": "p"},
-         {"label": "raw label", "stroke": "#bbbbbb", "width": 1, "scale": "label",
-          "dash": (3, 3)},
-         {"label": "label", "stroke": "#000000", "width": 2, "scale": "label"}),
+        (
+            {"label": "p Idle", "stroke": _IDLE, "width": 1, "scale": "p"},
+            {"label": "p Driving", "stroke": _DRIVING, "width": 1, "scale": "p"},
+            {"label": "p Contact", "stroke": _CONTACT, "width": 1, "scale": "p"},
+            {
+                "label": "raw label",
+                "stroke": "#bbbbbb",
+                "width": 1,
+                "scale": "label",
+                "dash": (3, 3),
+            },
+            {"label": "label", "stroke": "#000000", "width": 2, "scale": "label"},
+        ),
         scales={"p": {"range": (0.0, 1.05)}, "label": {"range": (-1.3, 2.3)}},
-        axes=({}, {"scale": "p"},
-              {"scale": "label", "side": 1, "splits": (-1, 0, 1, 2),
-               "values": ("?", "Idle", "Driv", "Cont"), "grid": {"show": False}}),
+        axes=(
+            {},
+            {"scale": "p"},
+            {
+                "scale": "label",
+                "side": 1,
+                "splits": (-1, 0, 1, 2),
+                "values": ("?", "Idle", "Driv", "Cont"),
+                "grid": {"show": False},
+            },
+        ),
     ),
     PlotSpec(
-        "adaptation", "Damping b (N s/m) and order alpha", ("b", "alpha"),
-        ({"label": "b", "stroke": "#8c564b", "width": 1.5, "scale": "b"},
-         {"label": "alpha", "stroke": "#e377c2", "width": 1.5, "scale": "alpha"}),
+        "adaptation",
+        "Damping b (N s/m) and order alpha",
+        ("b", "alpha"),
+        (
+            {"label": "b", "stroke": "#8c564b", "width": 1.5, "scale": "b"},
+            {"label": "alpha", "stroke": "#e377c2", "width": 1.5, "scale": "alpha"},
+        ),
         scales={"b": {"auto": True}, "alpha": {"auto": True}},
         axes=({}, {"scale": "b"}, {"scale": "alpha", "side": 1, "grid": {"show": False}}),
     ),
     PlotSpec(
-        "depth", "Depth against the target (mm)", ("depth", "target"),
-        ({"label": "depth", "stroke": "#17becf", "width": 1.5},
-         {"label": "target", "stroke": "#d62728", "width": 1, "dash": (6, 4)}),
+        "depth",
+        "Depth against the target (mm)",
+        ("depth", "target"),
+        (
+            {"label": "depth", "stroke": "#17becf", "width": 1.5},
+            {"label": "target", "stroke": "#d62728", "width": 1, "dash": (6, 4)},
+        ),
     ),
-)  # fmt: skip
+)
 
 
 # --- the stream, across controller restarts -------------------------------------------------
@@ -606,7 +640,7 @@ class LiveView:
             if self._server is not None:
                 return
             _check_host(self.host)
-            import viser  # noqa: PLC0415 (slow import, only when a live view runs)
+            import viser  # slow import, only when a live view runs
 
             class _Server(viser.ViserServer):
                 def request_share_url(self, verbose: bool = True) -> str | None:
@@ -735,9 +769,12 @@ class LiveView:
         self._panel = gui.add_markdown("**Controller offline**: starting")
         with gui.add_folder("Plots"):
             self._gui_window = gui.add_slider(
-                "Window (s)", min=WINDOW_MIN_S, max=WINDOW_MAX_S, step=5,
+                "Window (s)",
+                min=WINDOW_MIN_S,
+                max=WINDOW_MAX_S,
+                step=5,
                 initial_value=WINDOW_DEFAULT_S,
-            )  # fmt: skip
+            )
             self._gui_pause = gui.add_checkbox("Pause", False)
             clear = gui.add_button("Clear")
 
@@ -775,36 +812,57 @@ class LiveView:
         # No environment map: in a browser without a GPU it alone costs ~0.4 of a core, idle.
         scene.configure_environment_map(None)
         scene.configure_default_lights(True, cast_shadow=False)
-        scene.add_light_hemisphere("/sky", sky_color=(255, 255, 255), ground_color=(110, 110, 120),
-                                   intensity=1.6)  # fmt: skip
+        scene.add_light_hemisphere(
+            "/sky", sky_color=(255, 255, 255), ground_color=(110, 110, 120), intensity=1.6
+        )
         surface = self._surface_default
         server.initial_camera.position = (surface - 0.10, -0.34, 0.15)
         server.initial_camera.look_at = (surface - 0.03, 0.0, -0.01)
         scene.add_grid(
-            "/floor", width=0.8, height=0.6, cell_size=0.05, section_size=0.1,
+            "/floor",
+            width=0.8,
+            height=0.6,
+            cell_size=0.05,
+            section_size=0.1,
             position=(surface - 0.15, 0.0, -WORKPIECE_M[2] / 2),
-        )  # fmt: skip
+        )
         workpiece = scene.add_box(
-            "/workpiece", color=(196, 154, 108), dimensions=WORKPIECE_M, opacity=0.55,
+            "/workpiece",
+            color=(196, 154, 108),
+            dimensions=WORKPIECE_M,
+            opacity=0.55,
             position=(surface + WORKPIECE_M[0] / 2, 0.0, 0.0),
-        )  # fmt: skip
+        )
         hole = scene.add_cylinder(
-            "/hole", radius=BIT_RADIUS_M * 1.15, height=0.001, color=(45, 30, 15),
-            wxyz=_TO_X, position=(surface, 0.0, 0.0), visible=False,
-        )  # fmt: skip
+            "/hole",
+            radius=BIT_RADIUS_M * 1.15,
+            height=0.001,
+            color=(45, 30, 15),
+            wxyz=_TO_X,
+            position=(surface, 0.0, 0.0),
+            visible=False,
+        )
         drill = scene.add_frame("/drill", show_axes=False, position=(0.0, 0.0, 0.0))
         scene.add_cylinder(
-            "/drill/bit", radius=BIT_RADIUS_M, height=BIT_LENGTH_M, color=(180, 180, 190),
-            wxyz=_TO_X, position=(-BIT_LENGTH_M / 2, 0.0, 0.0),
-        )  # fmt: skip
+            "/drill/bit",
+            radius=BIT_RADIUS_M,
+            height=BIT_LENGTH_M,
+            color=(180, 180, 190),
+            wxyz=_TO_X,
+            position=(-BIT_LENGTH_M / 2, 0.0, 0.0),
+        )
         body = scene.add_box(
-            "/drill/body", color=UNKNOWN_RGB, dimensions=(0.12, 0.05, 0.07),
+            "/drill/body",
+            color=UNKNOWN_RGB,
+            dimensions=(0.12, 0.05, 0.07),
             position=(-BIT_LENGTH_M - 0.06, 0.0, 0.0),
-        )  # fmt: skip
+        )
         tag = scene.add_label(
-            "/drill/tag", "unknown", position=(-BIT_LENGTH_M - 0.06, 0.0, 0.05),
+            "/drill/tag",
+            "unknown",
+            position=(-BIT_LENGTH_M - 0.06, 0.0, 0.05),
             anchor="bottom-center",
-        )  # fmt: skip
+        )
         return _Scene(drill, body, tag, workpiece, hole, surface)
 
     # --- the feed ------------------------------------------------------------------------------
@@ -914,8 +972,11 @@ class LiveView:
     def _update_panel(self, now: float, online: bool, reason: str) -> None:
         """At PANEL_PERIOD_S, or at once when the controller, trial, phase or label change."""
         rec = self._newest
-        key = (online, reason, None if rec is None else (int(rec["trial_id"]), int(rec["phase"]),
-                                                          int(rec["label"])))  # fmt: skip
+        key = (
+            online,
+            reason,
+            None if rec is None else (int(rec["trial_id"]), int(rec["phase"]), int(rec["label"])),
+        )
         if key == self._panel_key and now - self._panel_t < PANEL_PERIOD_S:
             return
         self._panel_key, self._panel_t = key, now

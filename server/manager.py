@@ -100,9 +100,7 @@ def _progress(session: StudySession) -> dict[str, Any]:
     n_slots = len(session.condition_order)
     latest = latest_attempts(list(session.trials))
     done = [
-        slot in latest
-        and latest[slot].status is TrialStatus.COMPLETED
-        and not latest[slot].invalid
+        slot in latest and latest[slot].status is TrialStatus.COMPLETED and not latest[slot].invalid
         for slot in range(n_slots)
     ]
     current = next((slot for slot in range(n_slots) if not done[slot]), n_slots)
@@ -215,9 +213,12 @@ class ExperimentManager:
                 )
                 log.info(
                     "session %d (%s) is %s at slot %d of %d",
-                    session.id, session.participant.code, session.status.value,
-                    progress["current_slot"], progress["n_slots"],
-                )  # fmt: skip
+                    session.id,
+                    session.participant.code,
+                    session.status.value,
+                    progress["current_slot"],
+                    progress["n_slots"],
+                )
         self._refresh_summary()
 
     def active_session_id(self) -> int | None:
@@ -249,9 +250,7 @@ class ExperimentManager:
                 protocol.order_policy,
                 protocol.seed,
                 participant_code=participant.code,
-                completed_participants=completed_participants(
-                    s, protocol.id, simulated=simulated
-                ),
+                completed_participants=completed_participants(s, protocol.id, simulated=simulated),
             )
             session = StudySession(
                 participant=participant,
@@ -315,9 +314,12 @@ class ExperimentManager:
             target = session.protocol.target_depth_m
         self._active_session_id = session_id
         self.prompts.update(
-            cause="session", session_status="running", trial_number=1, n_trials=n_slots,
+            cause="session",
+            session_status="running",
+            trial_number=1,
+            n_trials=n_slots,
             target_depth_m=target,
-        )  # fmt: skip
+        )
         return self._session_changed(session_id)
 
     def pause_session(self, session_id: int) -> SessionDetail:
@@ -401,16 +403,22 @@ class ExperimentManager:
                 trial.model_id = fields.pop("_model_id", None)
                 trial.software_version_id = self.software_version_id or trial.software_version_id
                 self._event(
-                    s, "arm", session_id=session.id, trial_id=trial.id,
+                    s,
+                    "arm",
+                    session_id=session.id,
+                    trial_id=trial.id,
                     details={k: v for k, v in fields.items() if k != "condition"},
-                )  # fmt: skip
+                )
                 session_id, slot = session.id, trial.slot
                 n_slots, target = len(session.condition_order), trial.target_depth_m
             self.recorder.open_trial(trial_id, session_id)
             self.prompts.update(
-                cause="arm", trial_number=slot + 1, n_trials=n_slots, target_depth_m=target,
+                cause="arm",
+                trial_number=slot + 1,
+                n_trials=n_slots,
+                target_depth_m=target,
                 session_status="running",
-            )  # fmt: skip
+            )
             try:
                 self.link.request("arm", **fields)
             except (ControllerUnavailable, ControllerRefused) as exc:
@@ -424,9 +432,7 @@ class ExperimentManager:
                         trial.surface_x_m = None
                         trial.model_sha256 = None
                         trial.model_id = None
-                    self._event(
-                        s, f"arm failed: {exc}", session_id=session_id, trial_id=trial_id
-                    )
+                    self._event(s, f"arm failed: {exc}", session_id=session_id, trial_id=trial_id)
                 if isinstance(exc, ControllerRefused):
                     raise ControllerRefused(f"the controller refused to arm: {exc}") from None
                 raise
@@ -518,9 +524,12 @@ class ExperimentManager:
                     )
                 session_id = trial.session_id
                 self._event(
-                    s, command, session_id=session_id, trial_id=trial_id,
+                    s,
+                    command,
+                    session_id=session_id,
+                    trial_id=trial_id,
                     details={"reason": reason},
-                )  # fmt: skip
+                )
             self._finished[trial_id] = waiter
             runs = self._controller_runs(trial_id)
             if runs:
@@ -562,9 +571,12 @@ class ExperimentManager:
             if not trial.status.finished:
                 raise Conflict(
                     f"trial {trial_id} is {trial.status.value}: "
-                    + ("it has not run yet" if trial.status is TrialStatus.PENDING else
-                       "abort it first, then redo it")
-                )  # fmt: skip
+                    + (
+                        "it has not run yet"
+                        if trial.status is TrialStatus.PENDING
+                        else "abort it first, then redo it"
+                    )
+                )
             if not is_latest(s, trial):
                 raise Conflict(
                     f"trial {trial_id} is not the newest attempt of slot {trial.slot}: "
@@ -587,9 +599,12 @@ class ExperimentManager:
             s.add(new)
             s.flush()
             self._event(
-                s, "redo", session_id=session.id, trial_id=trial_id,
+                s,
+                "redo",
+                session_id=session.id,
+                trial_id=trial_id,
                 details={"new_trial_id": new.id, "reason": body.reason},
-            )  # fmt: skip
+            )
             new_id, session_id = new.id, session.id
         self._trial_changed(trial_id)
         self._session_changed(session_id)
@@ -601,9 +616,12 @@ class ExperimentManager:
             trial.invalid = True
             trial.invalid_reason = reason
             self._event(
-                s, "invalidate", session_id=trial.session_id, trial_id=trial_id,
+                s,
+                "invalidate",
+                session_id=trial.session_id,
+                trial_id=trial_id,
                 details={"reason": reason},
-            )  # fmt: skip
+            )
             session_id = trial.session_id
         self._session_changed(session_id)
         return self._trial_changed(trial_id)
@@ -622,10 +640,12 @@ class ExperimentManager:
                 trial.invalid = bool(given["invalid"])
                 trial.invalid_reason = given.get("invalid_reason") if trial.invalid else None
                 self._event(
-                    s, "invalidate" if trial.invalid else "validate",
-                    session_id=trial.session_id, trial_id=trial_id,
+                    s,
+                    "invalidate" if trial.invalid else "validate",
+                    session_id=trial.session_id,
+                    trial_id=trial_id,
                     details={"reason": trial.invalid_reason},
-                )  # fmt: skip
+                )
             session_id = trial.session_id
         self._session_changed(session_id)
         return self._trial_changed(trial_id)
@@ -643,9 +663,11 @@ class ExperimentManager:
         finally:
             with self.sessions.begin() as s:
                 self._event(
-                    s, command, session_id=self._active_session_id,
+                    s,
+                    command,
+                    session_id=self._active_session_id,
                     details={**fields, "outcome": outcome},
-                )  # fmt: skip
+                )
         return result
 
     def note_controller_exit(self, reason: str) -> None:
@@ -675,8 +697,13 @@ class ExperimentManager:
                     ):
                         session.status = SessionStatus.COMPLETED
                         session.ended_at = _now()
-                        s.add(Event(session_id=session.id, kind=EventKind.INFO,
-                                    text="session completed: every slot has a valid trial"))
+                        s.add(
+                            Event(
+                                session_id=session.id,
+                                kind=EventKind.INFO,
+                                text="session completed: every slot has a valid trial",
+                            )
+                        )
                         if self._active_session_id == session.id:
                             self._active_session_id = None
                         self.prompts.update(cause="session", session_status="completed")

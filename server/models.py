@@ -432,9 +432,7 @@ class SampleGap(Base):
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    trial_id: Mapped[int] = mapped_column(
-        ForeignKey("trials.id", ondelete="CASCADE"), index=True
-    )
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", ondelete="CASCADE"), index=True)
     first_seq: Mapped[int] = mapped_column(BigInteger)
     last_seq: Mapped[int] = mapped_column(BigInteger)
     reason: Mapped[str] = mapped_column(Text)
@@ -450,9 +448,7 @@ class Label(Base):
 
     __tablename__ = "labels"
     __table_args__ = (
-        CheckConstraint(
-            "onset_t_s IS NOT NULL OR onset_seq IS NOT NULL", name="onset_given"
-        ),
+        CheckConstraint("onset_t_s IS NOT NULL OR onset_seq IS NOT NULL", name="onset_given"),
         CheckConstraint("onset_seq IS NULL OR onset_seq >= 0", name="onset_seq_non_negative"),
         Index(None, "trial_id", "subtask"),
     )
@@ -484,9 +480,7 @@ class Event(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id", ondelete="RESTRICT"))
-    session_id: Mapped[int | None] = mapped_column(
-        ForeignKey("sessions.id", ondelete="RESTRICT")
-    )
+    session_id: Mapped[int | None] = mapped_column(ForeignKey("sessions.id", ondelete="RESTRICT"))
     seq: Mapped[int | None] = mapped_column(BigInteger)
     """Loop cycle at which it happened (controller events)."""
     t_s: Mapped[float | None] = mapped_column(Float)

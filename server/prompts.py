@@ -95,8 +95,10 @@ def prompt_for(inputs: PromptInputs) -> dict[str, Any]:
         screen, title, detail = Screen.FAULT, "Please wait", "The system is restarting"
     elif inputs.latched & int(STOPPING_FLAGS):
         screen, title, detail = (
-            Screen.FAULT, "STOP", "Let go of the handle. The operator will help you."
-        )  # fmt: skip
+            Screen.FAULT,
+            "STOP",
+            "Let go of the handle. The operator will help you.",
+        )
     elif phase == TrialPhase.CONTACT:
         target_mm = inputs.target_depth_m * 1e3
         depth_mm = max(0.0, inputs.depth_m * 1e3)

@@ -96,6 +96,7 @@ def prefer_cpu(priority: int = PROMPT_PRIORITY) -> str:
         return f"normal ({exc.__class__.__name__})"
     return f"SCHED_FIFO {priority}"
 
+
 STATUS_OF_PHASE = {
     int(TrialPhase.DONE): TrialStatus.COMPLETED,
     int(TrialPhase.ABORTED): TrialStatus.ABORTED,
@@ -365,9 +366,20 @@ class Recorder:
             for name in ("seq", "trial_id", "safety_flags", "robot_seq"):
                 out[name] = int(rec[name])
             for name in (
-                "t_s", "x_m", "v_mps", "v_ref_mps", "f_int_n", "f_h_n", "m", "b_nspm",
-                "alpha", "depth_m", "p_idle", "p_driving", "p_contact",
-            ):  # fmt: skip
+                "t_s",
+                "x_m",
+                "v_mps",
+                "v_ref_mps",
+                "f_int_n",
+                "f_h_n",
+                "m",
+                "b_nspm",
+                "alpha",
+                "depth_m",
+                "p_idle",
+                "p_driving",
+                "p_contact",
+            ):
                 value = float(rec[name])
                 out[name] = value if math.isfinite(value) else None
             armed = self._armed_t_s
@@ -437,7 +449,7 @@ class Recorder:
             except StreamError as exc:
                 self._note_error(f"stream: {exc}")
                 self._detach()
-            except Exception as exc:  # noqa: BLE001 (the reader must outlive any bug)
+            except Exception as exc:  # the reader must outlive any bug
                 log.exception("recorder reader")
                 self._note_error(f"reader: {exc!r}")
             if stopping:
@@ -473,12 +485,18 @@ class Recorder:
             rec = self._last_rec
             self.listener.on_phase(
                 PhaseChange(
-                    trial_id=int(rec["trial_id"]), phase=self._phase, previous=-1,
-                    seq=int(rec["seq"]), t_s=float(rec["t_s"]), event_mono_ns=None,
-                    detected_mono_ns=time.monotonic_ns(), label=self._label,
-                    depth_m=float(rec["depth_m"]), text="attached",
+                    trial_id=int(rec["trial_id"]),
+                    phase=self._phase,
+                    previous=-1,
+                    seq=int(rec["seq"]),
+                    t_s=float(rec["t_s"]),
+                    event_mono_ns=None,
+                    detected_mono_ns=time.monotonic_ns(),
+                    label=self._label,
+                    depth_m=float(rec["depth_m"]),
+                    text="attached",
                 )
-            )  # fmt: skip
+            )
 
     def _catch_up(self, reader: StreamReader) -> None:
         """What the ring held before we attached: records and events of open trials are
@@ -489,7 +507,8 @@ class Recorder:
                 self._queue_event(ev)
             if int(ev["kind"]) == EventKind.PHASE:
                 self._trial_phase[int(ev["trial_id"])] = (
-                    int(ev["code"]), decode_text(bytes(ev["text"]))
+                    int(ev["code"]),
+                    decode_text(bytes(ev["text"])),
                 )
         recs = reader.read().records
         if not len(recs):
@@ -544,9 +563,7 @@ class Recorder:
         if doc is None:
             self._check_recovered_timeout()
             return
-        running = doc.get("phase") in {p.name.lower() for p in TrialPhase if p.active} | {
-            "homing"
-        }
+        running = doc.get("phase") in {p.name.lower() for p in TrialPhase if p.active} | {"homing"}
         for trial_id in sorted(self._to_check):
             if running and doc.get("trial_id") == trial_id:
                 continue
@@ -604,9 +621,15 @@ class Recorder:
             for i in rows[np.flatnonzero(phases[rows] != prev)]:
                 rec = recs[i]
                 self._phase_changed(
-                    int(rec["trial_id"]), int(rec["phase"]), int(rec["seq"]),
-                    float(rec["t_s"]), int(rec["label"]), float(rec["depth_m"]), seen_ns, "",
-                )  # fmt: skip
+                    int(rec["trial_id"]),
+                    int(rec["phase"]),
+                    int(rec["seq"]),
+                    float(rec["t_s"]),
+                    int(rec["label"]),
+                    float(rec["depth_m"]),
+                    seen_ns,
+                    "",
+                )
         last = recs[-1]
         self._last_rec = last.copy()
         self._label = int(last["label"])
@@ -753,7 +776,7 @@ class Recorder:
     def _write_loop(self) -> None:
         try:
             self._recover()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             log.exception("recorder recovery")
             self._note_error(f"recovery: {exc!r}")
         next_flush = time.monotonic() + self.flush_s
@@ -776,7 +799,7 @@ class Recorder:
                 if item is not None and item[0] == "sync":
                     self._flush()
                     item[1].set()
-            except Exception as exc:  # noqa: BLE001 (the writer must outlive any bug)
+            except Exception as exc:  # the writer must outlive any bug
                 log.exception("recorder writer")
                 self._note_error(f"writer: {exc!r}")
                 if item is not None and item[0] == "sync":
@@ -1020,7 +1043,7 @@ class Recorder:
         for trial_id, session_id in rows:
             try:
                 self._recover_trial(trial_id, session_id)
-            except Exception as exc:  # noqa: BLE001 (one bad trial must not stop the others)
+            except Exception as exc:  # one bad trial must not stop the others
                 log.exception("recovering trial %d", trial_id)
                 self._note_error(f"recovering trial {trial_id}: {exc!r}")
 
@@ -1048,9 +1071,7 @@ class Recorder:
             if trial_file is not None
             else np.zeros(0, dtype=RECORD_DTYPE)
         )
-        stored = self._store(
-            state, np.zeros(0, dtype=RECORD_DTYPE), fill_tail=True, logged=logged
-        )
+        stored = self._store(state, np.zeros(0, dtype=RECORD_DTYPE), fill_tail=True, logged=logged)
         outcome: TrialStatus | None = None
         reason = ""
         if path is not None:

@@ -173,9 +173,7 @@ def append_samples(
     counted = session.execute(
         update(Trial)
         .where(Trial.id == trial_id)
-        .values(
-            n_samples=Trial.n_samples + len(records), n_gaps=Trial.n_gaps + len(gaps)
-        )
+        .values(n_samples=Trial.n_samples + len(records), n_gaps=Trial.n_gaps + len(gaps))
         .execution_options(synchronize_session=False)
     )
     if counted.rowcount != 1:  # type: ignore[attr-defined]
@@ -228,9 +226,7 @@ def record_gap(
         )
         if clash:
             what = "stored samples" if model is SampleChunk else "a recorded gap"
-            raise InputError(
-                f"trial {trial_id}: gap {first_seq}..{last_seq} overlaps {what}"
-            )
+            raise InputError(f"trial {trial_id}: gap {first_seq}..{last_seq} overlaps {what}")
     counted = session.execute(
         update(Trial)
         .where(Trial.id == trial_id)

@@ -88,19 +88,30 @@ class ControllerLaunch:
 
     def controller_argv(self) -> list[str]:
         argv = [
-            sys.executable, "-m", "phrilab", "controller",
-            "--data-dir", str(Path(self.data_dir).resolve()),
-            "--robot", self.robot,
-            "--sensors", self.sensors,
-            "--rate", str(self.rate_hz),
-        ]  # fmt: skip
+            sys.executable,
+            "-m",
+            "phrilab",
+            "controller",
+            "--data-dir",
+            str(Path(self.data_dir).resolve()),
+            "--robot",
+            self.robot,
+            "--sensors",
+            self.sensors,
+            "--rate",
+            str(self.rate_hz),
+        ]
         if self.robot == "sim":
             argv += [
-                "--time-scale", repr(float(self.time_scale)),
-                "--sim-participant", self.sim_participant,
-                "--sim-material", self.sim_material,
-                "--sim-seed", str(self.sim_seed),
-            ]  # fmt: skip
+                "--time-scale",
+                repr(float(self.time_scale)),
+                "--sim-participant",
+                self.sim_participant,
+                "--sim-material",
+                self.sim_material,
+                "--sim-seed",
+                str(self.sim_seed),
+            ]
         if not self.realtime:
             argv.append("--no-realtime")
         return argv
@@ -281,7 +292,7 @@ class Supervisor:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._close_log()
-            self._log_file = open(path, "ab")  # noqa: SIM115 (kept open while it runs)
+            self._log_file = open(path, "ab")  # kept open while it runs
             self._log_file.write(
                 f"--- {datetime.now(UTC).isoformat()} starting the controller\n".encode()
             )
@@ -329,9 +340,13 @@ class Supervisor:
             code = proc.poll()
             if code is not None:
                 planned = self._restart_now.is_set()
-                self.last_exit = "restart" if planned else (
-                    f"controller process {_exit_text(code)}"
-                    + (f" ({tail})" if (tail := self._log_tail()) else "")
+                self.last_exit = (
+                    "restart"
+                    if planned
+                    else (
+                        f"controller process {_exit_text(code)}"
+                        + (f" ({tail})" if (tail := self._log_tail()) else "")
+                    )
                 )
                 return
             time.sleep(0.05)

@@ -221,11 +221,9 @@ def save_model(trained: TrainedModel, path: str | Path) -> Path:
 # ---------------------------------------------------------------------------------- torch
 
 
-def build_network(
-    n_in: int, hidden: int, layers: int, dropout: float
-) -> torch.nn.Sequential:
+def build_network(n_in: int, hidden: int, layers: int, dropout: float) -> torch.nn.Sequential:
     """Dense-ReLU-Dropout x layers, then Dense to 3 logits; Glorot-uniform, zero biases."""
-    import torch  # noqa: PLC0415
+    import torch
 
     mods: list[torch.nn.Module] = []
     width = n_in
@@ -242,7 +240,7 @@ def build_network(
 
 
 def _linears(net: torch.nn.Module) -> list[torch.nn.Linear]:
-    import torch  # noqa: PLC0415
+    import torch
 
     return [m for m in net.modules() if isinstance(m, torch.nn.Linear)]
 
@@ -251,7 +249,7 @@ def torch_reference(model: MlpModel) -> torch.nn.Module:
     """The model as a torch module on raw windows (B, 180) -> probabilities (B, 3), float32:
     g(x) (identity, or asinh(x / scale)), (g - mean) / std, the layers, softmax. The
     independent twin of `MlpModel.forward` (which folds the standardisation into layer 1)."""
-    import torch  # noqa: PLC0415
+    import torch
 
     class Reference(torch.nn.Module):
         def __init__(self) -> None:
@@ -286,7 +284,7 @@ class _TorchState:
     """Deterministic algorithms and a thread count for the duration of a training run."""
 
     def __init__(self, threads: int) -> None:
-        import torch  # noqa: PLC0415
+        import torch
 
         self.torch = torch
         self.threads = threads
@@ -308,7 +306,7 @@ def regularised_loss(
     logits: torch.Tensor, labels: torch.Tensor, kernels: list[torch.Tensor], l2: float
 ) -> torch.Tensor:
     """Mean cross-entropy plus the Keras kernel regulariser l2 * sum(W^2) of every kernel."""
-    import torch  # noqa: PLC0415
+    import torch
 
     loss = torch.nn.functional.cross_entropy(logits, labels)
     if l2 > 0:
@@ -318,7 +316,7 @@ def regularised_loss(
 
 def _predict(net: torch.nn.Module, windows: Any, chunk: int = 16384) -> np.ndarray:
     """Argmax labels of every window of a WindowSet, in eval mode."""
-    import torch  # noqa: PLC0415
+    import torch
 
     out = np.empty(len(windows), dtype=np.int64)
     net.eval()
@@ -330,13 +328,11 @@ def _predict(net: torch.nn.Module, windows: Any, chunk: int = 16384) -> np.ndarr
     return out
 
 
-def fit(
-    data: Dataset, config: TrainConfig, progress: ProgressFn | None = None
-) -> TrainedModel:
+def fit(data: Dataset, config: TrainConfig, progress: ProgressFn | None = None) -> TrainedModel:
     """Train on a built dataset (see `train` for loading one)."""
-    import torch  # noqa: PLC0415
+    import torch
 
-    from server.evaluation import classification_metrics  # noqa: PLC0415
+    from server.evaluation import classification_metrics
 
     t0 = time.perf_counter()
     with _TorchState(config.threads):
@@ -373,9 +369,17 @@ def fit(
                 seen += len(idx)
                 if progress is not None and (b % 50 == 0 or b == batches - 1):
                     progress(
-                        Progress(epoch, config.epochs, b + 1, batches, loss_sum / seen,
-                                 correct / seen, None, best_epoch)
-                    )  # fmt: skip
+                        Progress(
+                            epoch,
+                            config.epochs,
+                            b + 1,
+                            batches,
+                            loss_sum / seen,
+                            correct / seen,
+                            None,
+                            best_epoch,
+                        )
+                    )
             pred = _predict(net, data.validation)
             val_acc = float((pred == data.validation.labels).mean())
             history.append(
@@ -391,9 +395,17 @@ def fit(
                 best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
             if progress is not None:
                 progress(
-                    Progress(epoch, config.epochs, batches, batches, loss_sum / seen,
-                             correct / seen, val_acc, best_epoch)
-                )  # fmt: skip
+                    Progress(
+                        epoch,
+                        config.epochs,
+                        batches,
+                        batches,
+                        loss_sum / seen,
+                        correct / seen,
+                        val_acc,
+                        best_epoch,
+                    )
+                )
             if config.patience and epoch - best_epoch >= config.patience:
                 break
         assert best_state is not None
@@ -444,8 +456,10 @@ def train(
 ) -> TrainedModel:
     """Load (a study folder, a database URL, or trials), build the dataset, train."""
     config = config or TrainConfig()
-    trials = data if isinstance(data, list) else load_trials(
-        data, whole_trial=config.dataset.whole_trial
+    trials = (
+        data
+        if isinstance(data, list)
+        else load_trials(data, whole_trial=config.dataset.whole_trial)
     )
     dataset = build_dataset(trials, config.dataset)
     return fit(dataset, config, progress)

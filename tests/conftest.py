@@ -109,9 +109,17 @@ class ServeProcess:
         self.data_dir = Path(data_dir)
         self.database_url = database_url
         self.token = token
-        self.extra = extra if extra is not None else [
-            "--sim-participant", "fast", "--time-scale", "4", "--no-realtime",
-        ]  # fmt: skip
+        self.extra = (
+            extra
+            if extra is not None
+            else [
+                "--sim-participant",
+                "fast",
+                "--time-scale",
+                "4",
+                "--no-realtime",
+            ]
+        )
         self.base_url = f"http://127.0.0.1:{port}"
         self.proc: object = None
         self.starts = 0
@@ -123,8 +131,17 @@ class ServeProcess:
     def argv(self) -> list[str]:
         import sys
 
-        argv = [sys.executable, "-m", "phrilab", "serve", "--port", str(self.port),
-                "--data-dir", str(self.data_dir), *self.extra]  # fmt: skip
+        argv = [
+            sys.executable,
+            "-m",
+            "phrilab",
+            "serve",
+            "--port",
+            str(self.port),
+            "--data-dir",
+            str(self.data_dir),
+            *self.extra,
+        ]
         if self.database_url:
             argv += ["--database-url", self.database_url]
         return argv
@@ -180,9 +197,7 @@ class ServeProcess:
         import httpx
 
         if getattr(self, "_client", None) is None:
-            self._client = httpx.Client(
-                base_url=self.base_url, headers=self.headers, timeout=15.0
-            )
+            self._client = httpx.Client(base_url=self.base_url, headers=self.headers, timeout=15.0)
         return self._client
 
     def close_client(self) -> None:

@@ -142,8 +142,17 @@ class PostgresServer:
         if not (self.data_dir / "PG_VERSION").exists():
             shutil.rmtree(self.data_dir, ignore_errors=True)
             self._run(
-                ["initdb", "-D", str(self.data_dir), "-U", SUPERUSER, "--auth=trust",
-                 "--encoding=UTF8", "--locale=C", "--no-sync"]
+                [
+                    "initdb",
+                    "-D",
+                    str(self.data_dir),
+                    "-U",
+                    SUPERUSER,
+                    "--auth=trust",
+                    "--encoding=UTF8",
+                    "--locale=C",
+                    "--no-sync",
+                ]
             )
         options = (
             f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.root} "
@@ -151,8 +160,19 @@ class PostgresServer:
             "-c max_connections=50"
         )
         self._run(
-            ["pg_ctl", "-D", str(self.data_dir), "-l", str(self.log_file), "-o", options,
-             "-w", "-t", "60", "start"]
+            [
+                "pg_ctl",
+                "-D",
+                str(self.data_dir),
+                "-l",
+                str(self.log_file),
+                "-o",
+                options,
+                "-w",
+                "-t",
+                "60",
+                "start",
+            ]
         )
         deadline = time.monotonic() + 30.0
         while True:  # pg_ctl -w waits for the socket; make sure TCP answers too

@@ -36,10 +36,21 @@ def controller_process(data_dir: Path, *extra: str) -> Iterator[subprocess.Popen
     scale = [] if "--robot" in extra else ["--time-scale", "4"]
     with open(log_path, "ab") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "phrilab", "controller", "--data-dir", str(data_dir),
-             "--sim-participant", "fast", *scale, *extra],
-            stdout=subprocess.DEVNULL, stderr=log,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "phrilab",
+                "controller",
+                "--data-dir",
+                str(data_dir),
+                "--sim-participant",
+                "fast",
+                *scale,
+                *extra,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=log,
+        )
     try:
         client = ChannelClient(data_dir)
 

@@ -90,8 +90,12 @@ def test_target_change_mid_ramp_restarts_from_the_current_value(shape: int) -> N
 
 
 def test_rows_ramp_independently_with_their_own_shape() -> None:
-    r = Ramp(np.array([0.0, 0.0, 0.0]), np.array([0.2, 0.1, 0.0]),
-             np.array([LINEAR, MINJERK, LINEAR]), RATE)
+    r = Ramp(
+        np.array([0.0, 0.0, 0.0]),
+        np.array([0.2, 0.1, 0.0]),
+        np.array([LINEAR, MINJERK, LINEAR]),
+        RATE,
+    )
     target = np.array([1.0, 1.0, 1.0])
     first = r.step(target).copy()
     assert first[0] == pytest.approx(0.01) and 0 < first[1] < 0.01 and first[2] == 1.0
@@ -178,10 +182,18 @@ def test_mixed_batch_and_start_trial_resets_to_initial_values() -> None:
 
 def test_set_condition_switches_a_row() -> None:
     p = _policy(["C1", "C1"])
-    custom = parse_condition({"name": "X", "controller": "foac", "schedule": "subtask",
-                              "m": 40, "b": {"idle": 100, "driving": 100, "contact": 500},
-                              "alpha": {"idle": 1, "driving": 1, "contact": 0.8},
-                              "t_w_s": 0.1, "ramp": "minimum-jerk"})
+    custom = parse_condition(
+        {
+            "name": "X",
+            "controller": "foac",
+            "schedule": "subtask",
+            "m": 40,
+            "b": {"idle": 100, "driving": 100, "contact": 500},
+            "alpha": {"idle": 1, "driving": 1, "contact": 0.8},
+            "t_w_s": 0.1,
+            "ramp": "minimum-jerk",
+        }
+    )
     p.set_condition(1, custom)
     m, b, a = _hold(p, [IDLE, IDLE], [0, 0], 1)
     assert m.tolist() == [50.0, 40.0] and b.tolist() == [400.0, 100.0]

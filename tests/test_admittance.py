@@ -185,8 +185,14 @@ def test_foac_at_alpha_one_is_ioac_in_mixed_batches() -> None:
     assert differs > n // 2  # the fractional row really is fractional
 
 
-def _gl_direct(f: np.ndarray, m: np.ndarray, b: np.ndarray, alpha: np.ndarray, rate: float,
-               clamp: float | None = None) -> np.ndarray:
+def _gl_direct(
+    f: np.ndarray,
+    m: np.ndarray,
+    b: np.ndarray,
+    alpha: np.ndarray,
+    rate: float,
+    clamp: float | None = None,
+) -> np.ndarray:
     """Full-history implicit GL, weights (-1)^j C(alpha, j) from scipy; one row.
 
     v_n (m T^-alpha + b) = F_n - m T^-alpha sum_{j=1..n} w_j v_{n-j}; history starts at rest.
@@ -216,13 +222,15 @@ def test_foac_matches_direct_grunwald_letnikov_with_changing_parameters(rate_hz:
     alpha = 0.85 + 0.15 * np.cos(np.arange(n) / 50.0) ** 2  # 0.85 .. 1.0
     expected = _gl_direct(f, m, b, alpha, rate_hz)
     foac = FractionalOrderAdmittance(1, rate_hz, memory_s=2.0)
-    got = np.array([foac.step(f[k:k + 1], m[k:k + 1], b[k:k + 1], alpha[k:k + 1])[0]
-                    for k in range(n)])
+    got = np.array(
+        [foac.step(f[k : k + 1], m[k : k + 1], b[k : k + 1], alpha[k : k + 1])[0] for k in range(n)]
+    )
     assert np.allclose(got, expected, rtol=1e-9, atol=1e-12)
 
 
-def _steady_state_damping(foac: FractionalOrderAdmittance, m: float, b: float,
-                          alpha: float) -> float:
+def _steady_state_damping(
+    foac: FractionalOrderAdmittance, m: float, b: float, alpha: float
+) -> float:
     """The damping b_eff the discrete operator has at steady state: the force for which a
     constant history v is a fixed point of the recursion is b_eff v.
 
@@ -302,7 +310,7 @@ def test_alpha_ramp_under_constant_force_does_not_jump(rate_hz: float) -> None:
     for n in range(n0 + nr + int(rate_hz)):
         a = 1.0 if n < n0 else max(0.85, 1.0 - 0.15 * (n - n0 + 1) / nr)
         v.append(foac.step(f, m, b, np.array([a]))[0])
-    vv = np.array(v[n0 - 1:])
+    vv = np.array(v[n0 - 1 :])
     rel = np.abs(np.diff(vv)) / np.abs(vv[:-1])
     assert rel.max() <= 0.01
     assert foac._alpha[0] == 0.85
@@ -339,11 +347,11 @@ def test_set_last_replaces_the_history_sample(alpha: float) -> None:
     ioac = IntegerOrderAdmittance(1, rate)
     got_f, got_i = [], []
     for k in range(n):
-        v = foac.step(f[k:k + 1], m[k:k + 1], b[k:k + 1], a[k:k + 1])
+        v = foac.step(f[k : k + 1], m[k : k + 1], b[k : k + 1], a[k : k + 1])
         foac.set_last(np.clip(v, -clamp, clamp))
         got_f.append(foac.v[0])
         if alpha == 1.0:
-            vi = ioac.step(f[k:k + 1], m[k:k + 1], b[k:k + 1])
+            vi = ioac.step(f[k : k + 1], m[k : k + 1], b[k : k + 1])
             ioac.set_last(np.clip(vi, -clamp, clamp))
             got_i.append(ioac.v[0])
     assert np.allclose(got_f, expected, rtol=1e-9, atol=1e-15)
@@ -386,8 +394,22 @@ def test_foac_rejects_bad_memory() -> None:
 
 
 def test_cli_response_json_is_the_step_response(capsys: pytest.CaptureFixture[str]) -> None:
-    argv = ["response", "--m", "50", "--b", "300", "--alpha", "0.85", "--rate", "500",
-            "--duration", "2", "--force", "1", "--json"]
+    argv = [
+        "response",
+        "--m",
+        "50",
+        "--b",
+        "300",
+        "--alpha",
+        "0.85",
+        "--rate",
+        "500",
+        "--duration",
+        "2",
+        "--force",
+        "1",
+        "--json",
+    ]
     assert main(argv) == 0
     data = json.loads(capsys.readouterr().out)
     t, v = step_response(50.0, 300.0, 0.85, 500.0, 2.0)
@@ -398,8 +420,24 @@ def test_cli_response_json_is_the_step_response(capsys: pytest.CaptureFixture[st
 
 def test_cli_response_table_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     png = tmp_path / "v.png"
-    assert main(["response", "--alpha", "1", "--b", "400", "--force", "4", "--duration", "1",
-                 "--plot", str(png)]) == 0
+    assert (
+        main(
+            [
+                "response",
+                "--alpha",
+                "1",
+                "--b",
+                "400",
+                "--force",
+                "4",
+                "--duration",
+                "1",
+                "--plot",
+                str(png),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.strip()[:1].isdigit()]
     assert len(rows) == 10
@@ -410,11 +448,17 @@ def test_cli_response_table_and_plot(tmp_path: Path, capsys: pytest.CaptureFixtu
 
 @pytest.mark.parametrize(
     "extra, field",
-    [(["--m", "0"], "m must be positive"), (["--alpha", "1.5"], "alpha"),
-     (["--rate", "300"], "rate"), (["--memory", "-1"], "memory"), (["--rows", "0"], "--rows")],
+    [
+        (["--m", "0"], "m must be positive"),
+        (["--alpha", "1.5"], "alpha"),
+        (["--rate", "300"], "rate"),
+        (["--memory", "-1"], "memory"),
+        (["--rows", "0"], "--rows"),
+    ],
 )
-def test_cli_response_bad_values_exit_2(extra: list[str], field: str,
-                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_response_bad_values_exit_2(
+    extra: list[str], field: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(["response", *extra]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("phrilab response: error:") and field in err[0]

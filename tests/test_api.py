@@ -120,7 +120,9 @@ def test_public_pages_need_no_token_and_show_nothing_personal(app_client: Any) -
     assert app_client.get("/ui/prompt.js", headers=anonymous).status_code == 200
     paths = app_client.get("/openapi.json", headers=anonymous).json()["paths"]
     assert {
-        "/api/participants", "/api/trials/{trial_id}/arm", "/api/protocols/{protocol_id}/preview"
+        "/api/participants",
+        "/api/trials/{trial_id}/arm",
+        "/api/protocols/{protocol_id}/preview",
     } <= set(paths)
     with app_client.websocket_connect("/ws/prompt", headers=anonymous) as ws:
         first = ws.receive_json()
@@ -221,8 +223,13 @@ def test_unexpected_errors_are_json_500(app_client: Any) -> None:
 def test_protocol_stores_full_snapshots_of_library_and_inline_conditions(app_client: Any) -> None:
     from controller.conditions import library
 
-    inline = {"name": "soft", "controller": "ioac", "m": 40, "b": {"idle": 300, "driving": 150,
-              "contact": 500}, "schedule": "subtask"}  # fmt: skip
+    inline = {
+        "name": "soft",
+        "controller": "ioac",
+        "m": 40,
+        "b": {"idle": 300, "driving": 150, "contact": 500},
+        "schedule": "subtask",
+    }
     made = protocol(app_client, conditions=["C3", inline], repetitions=3, order_policy="blocked")
     assert made["conditions"][0] == library()["C3"].to_dict()
     assert made["conditions"][1]["b"] == {"idle": 300.0, "driving": 150.0, "contact": 500.0}
@@ -238,10 +245,17 @@ def test_protocol_stores_full_snapshots_of_library_and_inline_conditions(app_cli
         (["C9"], "conditions[0]: unknown condition 'C9'"),
         (["C1", {"name": "bad", "controller": "ioac", "m": 50, "b": -3}], "conditions[1]: "),
         (
-            [{"name": "x", "controller": "ioac", "schedule": "subtask", "m": 50,
-              "b": {"idle": 1, "driving": "fast", "contact": 3}}],
+            [
+                {
+                    "name": "x",
+                    "controller": "ioac",
+                    "schedule": "subtask",
+                    "m": 50,
+                    "b": {"idle": 1, "driving": "fast", "contact": 3},
+                }
+            ],
             "b.driving",
-        ),  # fmt: skip
+        ),
         ([{"name": "f", "controller": "ioac", "m": 50, "b": 400, "alpha": 0.9}], "alpha"),
         (["C1", "C1"], "duplicate condition name(s) C1"),
         ([], "conditions:"),
@@ -268,7 +282,11 @@ def test_protocol_preview_matches_the_order_a_session_gets_and_then_locks(
         f"/api/protocols/{made['id']}/preview", params={"participant_code": "P05"}
     ).json()
     expected = make_order(
-        ["C1", "C2", "C3"], 2, "per-participant", 7, participant_code="P05",
+        ["C1", "C2", "C3"],
+        2,
+        "per-participant",
+        7,
+        participant_code="P05",
         completed_participants=0,
     )
     assert preview["conditions_by_slot"] == list(expected.conditions_by_slot)
@@ -295,9 +313,9 @@ def test_conditions_library_and_validation(app_client: Any) -> None:
     assert app_client.get("/api/conditions/C2").json()["b"]["driving"] == 200.0
     assert app_client.get("/api/conditions/Z").status_code == 404
     ok = app_client.post(
-        "/api/conditions/validate", json={"name": "n", "controller": "foac", "m": 50, "b": 300,
-                                          "alpha": 0.9}
-    )  # fmt: skip
+        "/api/conditions/validate",
+        json={"name": "n", "controller": "foac", "m": 50, "b": 300, "alpha": 0.9},
+    )
     assert ok.status_code == 200 and ok.json()["alpha"] == 0.9
     bad = app_client.post("/api/conditions/validate", json={"name": "n", "controller": "pid"})
     assert bad.status_code == 422 and "controller" in bad.json()["detail"]
@@ -311,8 +329,9 @@ def test_session_creates_pending_trials_and_runs_its_state_machine(
 ) -> None:
     pid = participant(app_client, "P01", consented=False)["id"]
     prot = protocol(app_client)
-    made = app_client.post("/api/sessions", json={"participant_code": "P01",
-                                                  "protocol_id": prot["id"]})  # fmt: skip
+    made = app_client.post(
+        "/api/sessions", json={"participant_code": "P01", "protocol_id": prot["id"]}
+    )
     assert made.status_code == 201
     session = made.json()
     assert session["status"] == "planned" and session["n_slots"] == 6
@@ -345,8 +364,9 @@ def test_session_creates_pending_trials_and_runs_its_state_machine(
 
 def running_session_attempt(client: Any, protocol_id: int) -> Any:
     participant(client, "P02")
-    other = client.post("/api/sessions", json={"participant_code": "P02",
-                                               "protocol_id": protocol_id})  # fmt: skip
+    other = client.post(
+        "/api/sessions", json={"participant_code": "P02", "protocol_id": protocol_id}
+    )
     return client.post(f"/api/sessions/{other.json()['id']}/start")
 
 
@@ -409,8 +429,9 @@ def test_arm_refusals(app_client: Any, engine: Any) -> None:
 def test_distance_schedule_needs_a_calibrated_surface(app_client: Any) -> None:
     pid = participant(app_client)["id"]
     prot = protocol(app_client, conditions=["T2"], repetitions=1)
-    session = app_client.post("/api/sessions", json={"participant_id": pid,
-                                                     "protocol_id": prot["id"]}).json()  # fmt: skip
+    session = app_client.post(
+        "/api/sessions", json={"participant_id": pid, "protocol_id": prot["id"]}
+    ).json()
     app_client.post(f"/api/sessions/{session['id']}/start")
     response = app_client.post(f"/api/trials/{session['next_trial_id']}/arm")
     assert response.status_code == 422

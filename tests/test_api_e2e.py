@@ -29,8 +29,9 @@ pytestmark = pytest.mark.slow
 FINISHED = ("completed", "aborted", "faulted")
 
 
-def wait_trial(client: Any, trial_id: int, statuses: tuple[str, ...], timeout_s: float = 30.0
-               ) -> dict[str, Any]:  # fmt: skip
+def wait_trial(
+    client: Any, trial_id: int, statuses: tuple[str, ...], timeout_s: float = 30.0
+) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
     while True:
         trial = client.get(f"/api/trials/{trial_id}").json()
@@ -53,14 +54,18 @@ def wait_phase(client: Any, phases: tuple[str, ...], timeout_s: float = 30.0) ->
 
 
 def start_session(client: Any, conditions: list[str], repetitions: int = 1) -> dict[str, Any]:
-    made = client.post("/api/participants", json={"code": "P01", "age": 29,
-                                                   "consented_at": "2025-05-01T08:00:00Z"})
+    made = client.post(
+        "/api/participants", json={"code": "P01", "age": 29, "consented_at": "2025-05-01T08:00:00Z"}
+    )
     assert made.status_code == 201, made.text
-    prot = client.post("/api/protocols", json={"name": "e2e", "conditions": conditions,
-                                               "repetitions": repetitions, "seed": 11})
+    prot = client.post(
+        "/api/protocols",
+        json={"name": "e2e", "conditions": conditions, "repetitions": repetitions, "seed": 11},
+    )
     assert prot.status_code == 201, prot.text
-    session = client.post("/api/sessions", json={"participant_code": "P01",
-                                                 "protocol_id": prot.json()["id"]})
+    session = client.post(
+        "/api/sessions", json={"participant_code": "P01", "protocol_id": prot.json()["id"]}
+    )
     assert session.status_code == 201, session.text
     started = client.post(f"/api/sessions/{session.json()['id']}/start")
     assert started.status_code == 200, started.text
@@ -92,9 +97,14 @@ def check_samples(engine: Any, data_dir: Any, trial_id: int) -> np.ndarray:
     assert np.all(got["trial_id"] == trial_id)
     logged = logged_records(data_dir, trial_id)
     assert len(got) == len(logged), (
-        trial_id, len(got), len(logged), got["seq"][[0, -1]], logged["seq"][[0, -1]],
-        got["phase"][-3:], logged["phase"][-3:],
-    )  # fmt: skip
+        trial_id,
+        len(got),
+        len(logged),
+        got["seq"][[0, -1]],
+        logged["seq"][[0, -1]],
+        got["phase"][-3:],
+        logged["phase"][-3:],
+    )
     assert got.tobytes() == logged.tobytes()
     return got
 
@@ -123,8 +133,11 @@ def test_a_study_session_end_to_end(
     detail = client.get(f"/api/trials/{slots[0]}").json()
     assert {lab["subtask"] for lab in detail["labels"]} == {"driving", "contact"}
     assert detail["surface_x_m"] == pytest.approx(0.20, abs=0.01)  # the sim's workpiece
-    phases = [e["text"] for e in client.get(f"/api/trials/{slots[0]}/events").json()["data"]
-              if e["kind"] == "phase"]  # fmt: skip
+    phases = [
+        e["text"]
+        for e in client.get(f"/api/trials/{slots[0]}/events").json()["data"]
+        if e["kind"] == "phase"
+    ]
     assert phases[0] == "armed" and phases[-1].startswith("done")
 
     # Slot 1: aborted while the participant drives; then redone, and the redo completes.
@@ -152,8 +165,11 @@ def test_a_study_session_end_to_end(
     final = client.get(f"/api/sessions/{sid}").json()
     assert final["status"] == "completed" and final["n_completed"] == 3
     assert [(t["slot"], t["attempt"], t["status"]) for t in final["trials"]] == [
-        (0, 1, "completed"), (1, 1, "aborted"), (1, 2, "completed"), (2, 1, "completed"),
-    ]  # fmt: skip
+        (0, 1, "completed"),
+        (1, 1, "aborted"),
+        (1, 2, "completed"),
+        (2, 1, "completed"),
+    ]
 
     # The export (server/routes/export.py), re-read with plain sqlite3.
     exported = client.get("/api/export", params={"format": "sqlite", "session": sid})
@@ -250,15 +266,24 @@ def test_arming_sends_the_active_registered_model(serve_process: Callable[..., A
     rng = np.random.default_rng(3)
     sizes = [180, 16, 3]
     data = encode_model(
-        [rng.normal(0, 0.1, (a, b)).astype("f4") for a, b in zip(sizes[:-1], sizes[1:],
-                                                                   strict=True)],
+        [
+            rng.normal(0, 0.1, (a, b)).astype("f4")
+            for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+        ],
         [np.zeros(b, "f4") for b in sizes[1:]],
-        mean=np.zeros(3), std=np.ones(3), window=60, rate_hz=500.0,
-    )  # fmt: skip
+        mean=np.zeros(3),
+        std=np.ones(3),
+        window=60,
+        rate_hz=500.0,
+    )
     server = serve_process()
     client = server.client()
-    made = client.post("/api/models", params={"name": "tiny"}, content=data,
-                       headers={"content-type": "application/octet-stream"})  # fmt: skip
+    made = client.post(
+        "/api/models",
+        params={"name": "tiny"},
+        content=data,
+        headers={"content-type": "application/octet-stream"},
+    )
     assert made.status_code in (200, 201), made.text
     model = made.json()
     client.post(f"/api/models/{model['id']}/activate").raise_for_status()

@@ -78,10 +78,16 @@ def test_defaults() -> None:
 JSON_FILE = {
     "conditions": [
         {"name": "soft", "controller": "ioac", "m": 20, "b": 150},
-        {"name": "smooth", "controller": "foac", "schedule": "subtask", "m": 50,
-         "b": {"idle": 300, "driving": 200, "contact": 400},
-         "alpha": {"idle": 1, "driving": 1, "contact": 0.9},
-         "t_w_s": 0.3, "ramp": "minimum-jerk"},
+        {
+            "name": "smooth",
+            "controller": "foac",
+            "schedule": "subtask",
+            "m": 50,
+            "b": {"idle": 300, "driving": 200, "contact": 400},
+            "alpha": {"idle": 1, "driving": 1, "contact": 0.9},
+            "t_w_s": 0.3,
+            "ramp": "minimum-jerk",
+        },
     ]
 }
 
@@ -136,9 +142,14 @@ def test_file_errors(tmp_path: Path) -> None:
 
 
 def _c(**over: Any) -> dict[str, Any]:
-    base: dict[str, Any] = {"name": "X", "controller": "foac", "schedule": "subtask", "m": 50,
-                            "b": {"idle": 300, "driving": 200, "contact": 400},
-                            "alpha": {"idle": 1, "driving": 1, "contact": 0.85}}
+    base: dict[str, Any] = {
+        "name": "X",
+        "controller": "foac",
+        "schedule": "subtask",
+        "m": 50,
+        "b": {"idle": 300, "driving": 200, "contact": 400},
+        "alpha": {"idle": 1, "driving": 1, "contact": 0.85},
+    }
     base.update(over)
     return {k: v for k, v in base.items() if v is not None}
 
@@ -157,8 +168,10 @@ def _c(**over: Any) -> dict[str, Any]:
         (_c(t_w_s=-0.1), r"\.t_w_s: must be >= 0"),
         (_c(t_w_s="0.2"), r"\.t_w_s: expected a number"),
         (_c(colour="red"), r"unknown field 'colour'"),
-        (_c(b={"idle": 300, "driving": 200, "contact": 400, "drilling": 1}),
-         r"\.b: unknown subtask 'drilling'"),
+        (
+            _c(b={"idle": 300, "driving": 200, "contact": 400, "drilling": 1}),
+            r"\.b: unknown subtask 'drilling'",
+        ),
         (_c(b={"idle": 300, "driving": 200}), r"\.b: missing subtask 'contact'"),
         (_c(name=None), r"\.name: required"),
         (_c(name="  "), r"\.name: required"),

@@ -63,9 +63,12 @@ def test_a_trial_end_to_end_with_stream_events_and_log(tmp_path: Path) -> None:
     phases = [int(p) for p in mine["phase"]]
     seen = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
     assert seen[-5:] == [
-        TrialPhase.DRIVING, TrialPhase.CONTACT, TrialPhase.TARGET,
-        TrialPhase.RETRACTED, TrialPhase.DONE,
-    ]  # fmt: skip
+        TrialPhase.DRIVING,
+        TrialPhase.CONTACT,
+        TrialPhase.TARGET,
+        TrialPhase.RETRACTED,
+        TrialPhase.DONE,
+    ]
     assert mine["alpha"].min() == pytest.approx(0.85)  # C3 ramps alpha at Contact
     phase_events = [int(e["code"]) for e in events if e["kind"] == 1]
     assert TrialPhase.TARGET in phase_events and TrialPhase.DONE in phase_events
@@ -84,16 +87,35 @@ def test_command_channel_rejects_bad_commands_and_strangers(tmp_path: Path) -> N
     with controller_process(tmp_path), ChannelClient(tmp_path) as client:
         bad = [
             ({"type": "fly"}, "unknown command type"),
-            ({"type": "arm", "trial_id": "7", "condition": C3, "target_depth_m": 0.005},
-             "trial_id must be an integer"),
-            ({"type": "arm", "trial_id": 7, "condition": {**C3, "m": -1},
-              "target_depth_m": 0.005}, "m must be > 0"),
-            ({"type": "arm", "trial_id": 7, "condition": C3, "target_depth_m": 0.5},
-             "target_depth_m must be"),
-            ({"type": "arm", "trial_id": 7, "condition": C3, "target_depth_m": 0.005,
-              "speed": 3}, "unknown field 'speed'"),
+            (
+                {"type": "arm", "trial_id": "7", "condition": C3, "target_depth_m": 0.005},
+                "trial_id must be an integer",
+            ),
+            (
+                {
+                    "type": "arm",
+                    "trial_id": 7,
+                    "condition": {**C3, "m": -1},
+                    "target_depth_m": 0.005,
+                },
+                "m must be > 0",
+            ),
+            (
+                {"type": "arm", "trial_id": 7, "condition": C3, "target_depth_m": 0.5},
+                "target_depth_m must be",
+            ),
+            (
+                {
+                    "type": "arm",
+                    "trial_id": 7,
+                    "condition": C3,
+                    "target_depth_m": 0.005,
+                    "speed": 3,
+                },
+                "unknown field 'speed'",
+            ),
             ({"type": "load_model", "path": str(tmp_path / "none.phm")}, "none.phm"),
-        ]  # fmt: skip
+        ]
         for i, (msg, why) in enumerate(bad):
             reply = client.send_raw(json.dumps({"id": 100 + i, **msg}).encode() + b"\n")
             assert reply["ok"] is False and why in reply["error"], (msg, reply)
@@ -188,8 +210,9 @@ def tiny_disk(path: Path, size: str = "192k") -> Iterator[Path]:
     path.mkdir()
     if os.geteuid() != 0 or shutil.which("mount") is None:
         pytest.skip("mounting a tiny tmpfs needs root")
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
-                          capture_output=True)  # fmt: skip
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True
+    )
     if done.returncode != 0:
         pytest.skip(f"cannot mount tmpfs: {done.stderr.decode().strip()}")
     try:
@@ -229,10 +252,25 @@ def _free_udp_port() -> int:
 def test_udp_peer_killed_mid_trial_faults_the_trial_with_zero_command(tmp_path: Path) -> None:
     port = _free_udp_port()
     peer = subprocess.Popen(
-        [sys.executable, "-m", "phrilab", "sim-robot", "--listen", f"127.0.0.1:{port}",
-         "--rate", "500", "--participant", "fast", "--realtime", "--watchdog", "25"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "phrilab",
+            "sim-robot",
+            "--listen",
+            f"127.0.0.1:{port}",
+            "--rate",
+            "500",
+            "--participant",
+            "fast",
+            "--realtime",
+            "--watchdog",
+            "25",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     try:
         assert peer.stdout is not None
         assert "listening" in peer.stdout.readline()
@@ -250,9 +288,7 @@ def test_udp_peer_killed_mid_trial_faults_the_trial_with_zero_command(tmp_path: 
                         return False
 
                 wait_for(arm, 10.0, "the arm accepted")
-                wait_for(
-                    lambda: phase_of(client) in ("driving", "faulted"), 20.0, "driving"
-                )
+                wait_for(lambda: phase_of(client) in ("driving", "faulted"), 20.0, "driving")
                 assert phase_of(client) == "driving", client.request("status")
                 peer.kill()  # kill -9: no BYE, state simply stops
                 peer.wait()
@@ -286,10 +322,27 @@ def test_bench_loop_json_contract(robot: str, tmp_path: Path) -> None:
     the UDP peer for `udp`, a stream reader in a third process that saw every record."""
     records = tmp_path / "cycles.npz"
     out = subprocess.run(
-        [sys.executable, "-m", "phrilab", "bench", "loop", "--rate", "500", "--seconds", "3",
-         "--robot", robot, "--json", "--records", str(records)],
-        capture_output=True, text=True, timeout=120, check=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "phrilab",
+            "bench",
+            "loop",
+            "--rate",
+            "500",
+            "--seconds",
+            "3",
+            "--robot",
+            robot,
+            "--json",
+            "--records",
+            str(records),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     data = json.loads(out.stdout)
     kept = np.load(records)
     assert kept["compute"].size == data["records_read"]  # every cycle the reader saw

@@ -52,8 +52,7 @@ def synthetic(
     rec["phase"] = TrialPhase.DRIVING
     if retract_at is not None:
         rec["phase"][retract_at:] = TrialPhase.TARGET
-    return labelled_trial(rec, key=key, participant=participant, condition=condition,
-                          rate_hz=RATE)  # fmt: skip
+    return labelled_trial(rec, key=key, participant=participant, condition=condition, rate_hz=RATE)
 
 
 def test_windows_are_time_major_and_labelled_at_their_last_sample() -> None:
@@ -125,13 +124,15 @@ def _nan(trials: list[LabelledTrial]) -> None:
 @pytest.mark.parametrize(
     "make, message",
     [
-        (lambda: [synthetic(f"t{i}", onsets=(100, 400)) for i in range(3)],
-         "no windows of class 'contact'"),
+        (
+            lambda: [synthetic(f"t{i}", onsets=(100, 400)) for i in range(3)],
+            "no windows of class 'contact'",
+        ),
         (lambda: [synthetic(f"t{i}", n=50) for i in range(3)], "shorter than the 60-sample"),
         (lambda: [synthetic("only")], "at least 2 trials"),
         (lambda: [synthetic("a"), synthetic("a")], "appears twice"),
     ],
-)  # fmt: skip
+)
 def test_datasets_that_cannot_train_are_refused(
     make: Callable[[], list[LabelledTrial]], message: str
 ) -> None:
@@ -151,8 +152,9 @@ def test_fingerprint_follows_content_not_order() -> None:
     assert fingerprint([a, b]) == fingerprint([b, a])
     changed = synthetic("b")
     changed.records["f_h_n"][10] += 0.5
-    changed = labelled_trial(changed.records, key="b", participant="P01", condition="C1",
-                             rate_hz=RATE)  # fmt: skip
+    changed = labelled_trial(
+        changed.records, key="b", participant="P01", condition="C1", rate_hz=RATE
+    )
     assert fingerprint([a, changed]) != fingerprint([a, b])
 
 
@@ -207,25 +209,45 @@ def test_database_trials_use_the_best_labels(study: Path, tmp_path: Path) -> Non
     upgrade(url)
     engine = make_engine(url)
     with make_sessionmaker(engine)() as s:
-        protocol = Protocol(name="p", conditions=[{"name": "C1"}], repetitions=1,
-                            order_policy=OrderPolicy.SHARED, seed=1)  # fmt: skip
+        protocol = Protocol(
+            name="p",
+            conditions=[{"name": "C1"}],
+            repetitions=1,
+            order_policy=OrderPolicy.SHARED,
+            seed=1,
+        )
         person = Participant(code="P09")
-        sess = StudySession(participant=person, protocol=protocol, condition_order=["C1"] * 3,
-                            order_seed=1, order_inputs={})  # fmt: skip
+        sess = StudySession(
+            participant=person,
+            protocol=protocol,
+            condition_order=["C1"] * 3,
+            order_seed=1,
+            order_inputs={},
+        )
         ids = []
         for slot, f in enumerate(files):
             status = TrialStatus.ABORTED if slot == 2 else TrialStatus.COMPLETED
-            trial = Trial(session=sess, slot=slot, condition_name=f.condition, condition={},
-                          target_depth_m=0.005, status=status)  # fmt: skip
+            trial = Trial(
+                session=sess,
+                slot=slot,
+                condition_name=f.condition,
+                condition={},
+                target_depth_m=0.005,
+                status=status,
+            )
             s.add(trial)
             s.flush()
             append_samples(s, trial.id, f.records)
             ids.append(trial.id)
         t_d = float(files[0].records["t_s"][400])
-        s.add(Label(trial_id=ids[0], subtask=Subtask.DRIVING, onset_t_s=t_d,
-                    source=LabelSource.MANUAL))  # fmt: skip
-        s.add(Label(trial_id=ids[0], subtask=Subtask.CONTACT, onset_seq=900,
-                    source=LabelSource.AUTO))  # fmt: skip
+        s.add(
+            Label(
+                trial_id=ids[0], subtask=Subtask.DRIVING, onset_t_s=t_d, source=LabelSource.MANUAL
+            )
+        )
+        s.add(
+            Label(trial_id=ids[0], subtask=Subtask.CONTACT, onset_seq=900, source=LabelSource.AUTO)
+        )
         s.commit()
     engine.dispose()
     got = {t.key: t for t in load_database(url)}

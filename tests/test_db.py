@@ -58,9 +58,13 @@ def new_protocol(name: str = "paper", policy: OrderPolicy = OrderPolicy.SHARED) 
 
 def new_session(participant: Participant, protocol: Protocol, **kwargs: Any) -> StudySession:
     order = make_order(
-        protocol.condition_names, protocol.repetitions, protocol.order_policy, protocol.seed,
-        participant_code=participant.code, completed_participants=0,
-    )  # fmt: skip
+        protocol.condition_names,
+        protocol.repetitions,
+        protocol.order_policy,
+        protocol.seed,
+        participant_code=participant.code,
+        completed_participants=0,
+    )
     return StudySession(
         participant=participant,
         protocol=protocol,
@@ -102,18 +106,26 @@ def _reflected_schema(engine: Engine) -> dict[str, Any]:
         schema[table] = {
             "checks": sorted((c["name"], c["sqltext"]) for c in insp.get_check_constraints(table)),
             "indexes": sorted(
-                (i["name"], tuple(i["column_names"]), bool(i["unique"]),
-                 sorted((k, str(v)) for k, v in (i.get("dialect_options") or {}).items()))
+                (
+                    i["name"],
+                    tuple(i["column_names"]),
+                    bool(i["unique"]),
+                    sorted((k, str(v)) for k, v in (i.get("dialect_options") or {}).items()),
+                )
                 for i in insp.get_indexes(table)
-            ),  # fmt: skip
+            ),
             "uniques": sorted(
                 (u["name"], tuple(u["column_names"])) for u in insp.get_unique_constraints(table)
             ),
             "fks": sorted(
-                (f["name"], tuple(f["constrained_columns"]), f["referred_table"],
-                 (f.get("options") or {}).get("ondelete"))
+                (
+                    f["name"],
+                    tuple(f["constrained_columns"]),
+                    f["referred_table"],
+                    (f.get("options") or {}).get("ondelete"),
+                )
                 for f in insp.get_foreign_keys(table)
-            ),  # fmt: skip
+            ),
         }
     return schema
 
@@ -402,9 +414,14 @@ def test_best_label_prefers_newest_manual_then_truth_then_auto(dbsession: Sessio
 
     def label(trial: Trial, subtask: Subtask, source: LabelSource, minute: int, t_s: float) -> None:
         dbsession.add(
-            Label(trial=trial, subtask=subtask, source=source, onset_t_s=t_s,
-                  created_at=t0 + timedelta(minutes=minute))
-        )  # fmt: skip
+            Label(
+                trial=trial,
+                subtask=subtask,
+                source=source,
+                onset_t_s=t_s,
+                created_at=t0 + timedelta(minutes=minute),
+            )
+        )
 
     label(t1, Subtask.DRIVING, LabelSource.AUTO, 0, 1.0)
     label(t1, Subtask.DRIVING, LabelSource.MANUAL, 1, 2.0)

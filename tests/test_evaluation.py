@@ -90,8 +90,7 @@ def test_delays_and_misses() -> None:
     s = delay_stats([10.0, 20.0, 30.0, 40.0, None])
     assert (s.median, s.mean, s.misses, s.n) == (25.0, 25.0, 1, 4)
     assert s.p90 == pytest.approx(37.0)  # linear interpolation between 30 and 40
-    assert delay_stats([None]).to_dict() == {"median": None, "mean": None, "p90": None,
-                                             "misses": 1}  # fmt: skip
+    assert delay_stats([None]).to_dict() == {"median": None, "mean": None, "p90": None, "misses": 1}
 
 
 def random_model() -> MlpModel:
@@ -100,8 +99,14 @@ def random_model() -> MlpModel:
     shapes = [(180, 75)] + [(75, 75)] * 4 + [(75, 3)]
     ks = [rng.uniform(-0.3, 0.3, s).astype(np.float32) for s in shapes]
     bs = [rng.normal(0, 0.3, s[1]).astype(np.float32) for s in shapes]
-    data = encode_model(ks, bs, mean=np.array([0.01, 5.0, 5.0]), std=np.array([0.02, 8.0, 8.0]),
-                        window=60, rate_hz=RATE)  # fmt: skip
+    data = encode_model(
+        ks,
+        bs,
+        mean=np.array([0.01, 5.0, 5.0]),
+        std=np.array([0.02, 8.0, 8.0]),
+        window=60,
+        rate_hz=RATE,
+    )
     return model_from_bytes(data, "random")
 
 
@@ -111,18 +116,23 @@ def loop_trials(source: SubtaskSource, n: int = 3) -> list[LabelledTrial]:
 
     rng = np.random.default_rng(5)
     scenes = [
-        Scene(participant=FAST, intent=draw_trial(FAST, rng), material=load_material("plywood"),
-              rpm=2000.0, surface_m=0.12, seed=100 + i)
+        Scene(
+            participant=FAST,
+            intent=draw_trial(FAST, rng),
+            material=load_material("plywood"),
+            rpm=2000.0,
+            surface_m=0.12,
+            seed=100 + i,
+        )
         for i in range(n)
-    ]  # fmt: skip
+    ]
     conds = resolve(("C1", "C2", "C3"))[:n]
     loop = LoopConfig(rate_hz=RATE, trial=TrialSettings(timeout_s=6.0))
     runs = run_trials(scenes, conds, lambda b, r: source, loop, PlantConfig(rate_hz=RATE))
     return [
-        labelled_trial(r.records, key=f"t{i}", participant="P01", condition=c.name,
-                       rate_hz=RATE)
+        labelled_trial(r.records, key=f"t{i}", participant="P01", condition=c.name, rate_hz=RATE)
         for i, (r, c) in enumerate(zip(runs, conds, strict=True))
-    ]  # fmt: skip
+    ]
 
 
 def test_offline_mlp_labels_are_the_loops_bit_for_bit() -> None:

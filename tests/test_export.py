@@ -117,20 +117,34 @@ def loaded(engine: Engine, study: Path) -> Loaded:
         conditions = db.scalars(select(Protocol)).one().conditions[:1]
         person = Participant(code="P01", age=31, consented_at=datetime(2024, 3, 1, 9, tzinfo=UTC))
         protocol = Protocol(
-            name="recorded", conditions=conditions, repetitions=1,
-            order_policy=OrderPolicy.SHARED, seed=3, locked=True,
+            name="recorded",
+            conditions=conditions,
+            repetitions=1,
+            order_policy=OrderPolicy.SHARED,
+            seed=3,
+            locked=True,
         )
         model = ClassifierModel.from_bytes("mlp", b"\x01model bytes", metrics={"f1": 0.9})
         session = StudySession(
-            participant=person, protocol=protocol, condition_order=["C1"], order_seed=3,
-            order_inputs={"policy": "shared"}, station="bench-1",
+            participant=person,
+            protocol=protocol,
+            condition_order=["C1"],
+            order_seed=3,
+            order_inputs={"policy": "shared"},
+            station="bench-1",
         )
         db.add_all([session, model])
         db.flush()
         trial = Trial(
-            session_id=session.id, slot=0, condition_name="C1", condition=conditions[0],
-            status=TrialStatus.COMPLETED, target_depth_m=0.005, model_id=model.id,
-            model_sha256=model.sha256, controller_trial_id=41,
+            session_id=session.id,
+            slot=0,
+            condition_name="C1",
+            condition=conditions[0],
+            status=TrialStatus.COMPLETED,
+            target_depth_m=0.005,
+            model_id=model.id,
+            model_sha256=model.sha256,
+            controller_trial_id=41,
             started_at=datetime(2024, 3, 1, 9, 5, 0, 123456, tzinfo=UTC),
         )
         db.add(trial)
@@ -140,16 +154,39 @@ def loaded(engine: Engine, study: Path) -> Loaded:
         append_samples(db, trial.id, records[:400])
         append_samples(db, trial.id, records[400:])  # the seq jump becomes a gap
         expected[trial.id] = records
-        db.add(Event(trial_id=trial.id, session_id=session.id, seq=500, t_s=1.0,
-                     kind=EventKind.PHASE, code=int(TrialPhase.DRIVING), details={"from": 2}))
-        db.add(Label(trial_id=trial.id, subtask=Subtask.DRIVING, onset_seq=300,
-                     source=LabelSource.AUTO, author="rules"))
+        db.add(
+            Event(
+                trial_id=trial.id,
+                session_id=session.id,
+                seq=500,
+                t_s=1.0,
+                kind=EventKind.PHASE,
+                code=int(TrialPhase.DRIVING),
+                details={"from": 2},
+            )
+        )
+        db.add(
+            Label(
+                trial_id=trial.id,
+                subtask=Subtask.DRIVING,
+                onset_seq=300,
+                source=LabelSource.AUTO,
+                author="rules",
+            )
+        )
         # A researcher corrects the truth of the first simulated trial: manual wins.
         first_sim = result.trial_ids[0]
-        truth = db.scalars(select(Label).where(
-            Label.trial_id == first_sim, Label.subtask == Subtask.CONTACT)).one()
-        manual = Label(trial_id=first_sim, subtask=Subtask.CONTACT, onset_t_s=2.5,
-                       source=LabelSource.MANUAL, author="AB", note="looked again")
+        truth = db.scalars(
+            select(Label).where(Label.trial_id == first_sim, Label.subtask == Subtask.CONTACT)
+        ).one()
+        manual = Label(
+            trial_id=first_sim,
+            subtask=Subtask.CONTACT,
+            onset_t_s=2.5,
+            source=LabelSource.MANUAL,
+            author="AB",
+            note="looked again",
+        )
         db.add(manual)
         db.flush()
         return Loaded(
@@ -423,9 +460,7 @@ def test_api_export_streams_a_readable_sqlite_file(
     assert list((tmp_path / "data" / "exports").iterdir()) == []  # scratch removed
 
 
-def test_api_export_streams_a_parquet_zip_and_filters(
-    client: TestClient, loaded: Loaded
-) -> None:
+def test_api_export_streams_a_parquet_zip_and_filters(client: TestClient, loaded: Loaded) -> None:
     auth = {"Authorization": f"Bearer {TOKEN}"}
     keep = loaded.recorded_session_id
     r = client.get("/api/export", params={"format": "parquet", "session": keep}, headers=auth)

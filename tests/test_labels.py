@@ -29,7 +29,11 @@ def test_moving_average_is_a_centred_mean() -> None:
 
 
 def scene(
-    n: int = 3000, d: int = 800, c: int = 2000, noise: float = 0.05, decel: bool = True,
+    n: int = 3000,
+    d: int = 800,
+    c: int = 2000,
+    noise: float = 0.05,
+    decel: bool = True,
     seed: int = 0,
 ) -> tuple[np.ndarray, ...]:
     """Idle, then F_h ramps up at d (tremor + push), contact at c: F_int drops below F_h."""
@@ -95,8 +99,9 @@ def trials() -> list[tuple[str, np.ndarray]]:
 
     spec = preset("paper-testing", participants=2, reps=1, profile="fast", seed=4)
     result = simulate_study(spec, jobs=1)
-    return [(str(t.trial_id), r.records) for t, r in zip(result.plan.trials, result.runs,
-                                                         strict=True)]  # fmt: skip
+    return [
+        (str(t.trial_id), r.records) for t, r in zip(result.plan.trials, result.runs, strict=True)
+    ]
 
 
 def test_onset_errors_on_simulated_trials_are_small(

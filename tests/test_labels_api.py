@@ -181,16 +181,32 @@ def test_bad_manual_onsets_are_refused_with_a_reason(station: Station) -> None:
     refused(post(url, json={"subtask": "idle", "onset_t_s": t0}), 422, "subtask")
     refused(post(url, json={"subtask": "driving"}), 422, "onset_t_s")
     refused(post(url, json={"subtask": "driving", "onset_t_s": t0, "who": "x"}), 422, "who")
-    refused(post(url, content=b'{"subtask": "driving", "onset_t_s": NaN}',
-                 headers={"Content-Type": "application/json"}), 422, "onset_t_s")  # fmt: skip
+    refused(
+        post(
+            url,
+            content=b'{"subtask": "driving", "onset_t_s": NaN}',
+            headers={"Content-Type": "application/json"},
+        ),
+        422,
+        "onset_t_s",
+    )
     labels = ok(station.client.get(url))["best"]
     contact_s, driving_s = labels["contact"]["onset_t_s"], labels["driving"]["onset_t_s"]
-    refused(post(url, json={"subtask": "driving", "onset_t_s": contact_s + 0.01}), 422,
-            "Contact onset first")  # fmt: skip
-    refused(post(url, json={"subtask": "contact", "onset_t_s": driving_s - 0.01}), 422,
-            "Driving onset first")  # fmt: skip
-    refused(post("/api/trials/999999/labels", json={"subtask": "driving", "onset_t_s": 1.0}),
-            404, "no trial")  # fmt: skip
+    refused(
+        post(url, json={"subtask": "driving", "onset_t_s": contact_s + 0.01}),
+        422,
+        "Contact onset first",
+    )
+    refused(
+        post(url, json={"subtask": "contact", "onset_t_s": driving_s - 0.01}),
+        422,
+        "Driving onset first",
+    )
+    refused(
+        post("/api/trials/999999/labels", json={"subtask": "driving", "onset_t_s": 1.0}),
+        404,
+        "no trial",
+    )
     assert not [x for x in station.labels(trial_id) if x.source is LabelSource.MANUAL]
 
 
@@ -250,10 +266,15 @@ def _new_trial(st: Station, records: np.ndarray | None) -> int:
             )
         )
         trial = Trial(
-            session_id=source.session_id, slot=source.slot, attempt=(attempt or 1) + 1,
-            condition_name=source.condition_name, condition=source.condition,
-            status=TrialStatus.ABORTED, target_depth_m=source.target_depth_m, simulated=True,
-        )  # fmt: skip
+            session_id=source.session_id,
+            slot=source.slot,
+            attempt=(attempt or 1) + 1,
+            condition_name=source.condition_name,
+            condition=source.condition,
+            status=TrialStatus.ABORTED,
+            target_depth_m=source.target_depth_m,
+            simulated=True,
+        )
         db.add(trial)
         db.flush()
         if records is not None:
@@ -269,8 +290,12 @@ def test_metrics_and_labels_refuse_what_cannot_be_computed(station: Station) -> 
         ("get", f"/api/trials/{empty}/metrics"),
     ]:
         refused(station.client.request(method, path), 409, "no recorded samples")
-    refused(station.client.post(f"/api/trials/{empty}/labels",
-                                json={"subtask": "driving", "onset_t_s": 1.0}), 409)  # fmt: skip
+    refused(
+        station.client.post(
+            f"/api/trials/{empty}/labels", json={"subtask": "driving", "onset_t_s": 1.0}
+        ),
+        409,
+    )
     assert ok(station.client.get(f"/api/trials/{empty}/labels"))["t_first_s"] is None
 
     # Stopped before the target: labels work, the metrics say why they cannot.

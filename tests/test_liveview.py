@@ -108,9 +108,15 @@ def signals(n: int, seed: int, rate_hz: float = 500.0, t0: float = 0.0) -> tuple
 
 @pytest.mark.parametrize(
     ("n", "n_keys", "nan_fraction", "seed"),
-    [(1, 1, 0.0, 0), (17, 3, 0.0, 1), (500, 40, 0.1, 2), (2000, 2000, 0.0, 3),
-     (300, 5, 0.6, 4), (64, 1, 0.0, 5)],
-)  # fmt: skip
+    [
+        (1, 1, 0.0, 0),
+        (17, 3, 0.0, 1),
+        (500, 40, 0.1, 2),
+        (2000, 2000, 0.0, 3),
+        (300, 5, 0.6, 4),
+        (64, 1, 0.0, 5),
+    ],
+)
 def test_minmax_pairs_matches_the_oracle(
     n: int, n_keys: int, nan_fraction: float, seed: int
 ) -> None:
@@ -238,11 +244,14 @@ def test_panel_text_online_and_offline() -> None:
     rec["trial_id"], rec["phase"], rec["label"], rec["raw_label"] = 7, TrialPhase.CONTACT, 2, 1
     rec["depth_m"] = 0.0031
     status = {
-        "rate_hz": 500.0, "state": "running", "condition": "C3", "target_depth_m": 0.005,
+        "rate_hz": 500.0,
+        "state": "running",
+        "condition": "C3",
+        "target_depth_m": 0.005,
         "condition_snapshot": {"description": "Adaptive FOAC"},
         "loop": {"compute_p50_us": 120.0, "compute_p99_us": 300.0, "missed_fraction": 0.001},
         "safety": {"latched": 0},
-    }  # fmt: skip
+    }
     text = panel_markdown(status, rec, online=True)
     assert "online" in text and "500 Hz" in text
     assert "**Trial** 7" in text and "**Condition** C3" in text and "**Phase** contact" in text

@@ -45,8 +45,13 @@ def weights(seed: int = 0, shapes: list[tuple[int, int]] | None = None) -> tuple
 def model_bytes(seed: int = 0, **kw: Any) -> bytes:
     ks, bs = weights(seed)
     created = {"created": "2026-01-01T00:00:00+00:00"}  # the same bytes on every call
-    args: dict[str, Any] = {"mean": MEAN, "std": STD, "window": 60, "rate_hz": 500.0,
-                            "info": created}
+    args: dict[str, Any] = {
+        "mean": MEAN,
+        "std": STD,
+        "window": 60,
+        "rate_hz": 500.0,
+        "info": created,
+    }
     args.update(kw)
     return encode_model(ks, bs, **args)
 
@@ -69,8 +74,15 @@ def raw_windows(n: int, seed: int = 1) -> np.ndarray:
 
 def test_round_trip_keeps_weights_and_header(tmp_path: Path) -> None:
     ks, bs = weights(3)
-    data = encode_model(ks, bs, mean=MEAN, std=STD, window=60, rate_hz=500.0,
-                        info={"training": {"fingerprint": "abc"}})  # fmt: skip
+    data = encode_model(
+        ks,
+        bs,
+        mean=MEAN,
+        std=STD,
+        window=60,
+        rate_hz=500.0,
+        info={"training": {"fingerprint": "abc"}},
+    )
     path = write_model(tmp_path / "m.phm", data)
     m = load_model(path, rate_hz=500.0)
     assert all(np.array_equal(a, b) for a, b in zip(m.kernels, ks, strict=True))
@@ -205,8 +217,9 @@ def test_numpy_matches_torch_on_ten_thousand_windows(transform: str) -> None:
     from server.training import torch_reference
 
     scale = np.array([1e-3, 0.5, 0.5]) if transform == "asinh" else None
-    mean, std = (np.array([0.5, 2.0, 2.5]), np.array([1.5, 2.1, 1.7])) if scale is not None else (
-        MEAN, STD)  # fmt: skip
+    mean, std = (
+        (np.array([0.5, 2.0, 2.5]), np.array([1.5, 2.1, 1.7])) if scale is not None else (MEAN, STD)
+    )
     m = model_from_bytes(model_bytes(5, mean=mean, std=std, transform=transform, scale=scale))
     x = raw_windows(10_000, seed=2)
     ours = m.forward(x)
@@ -231,10 +244,13 @@ def obs_at(rows: np.ndarray, k: int) -> Observation:
     """Observation of cycle k for rows with per-row signals (rows: (B, T, 3))."""
     b = rows.shape[0]
     return Observation(
-        t_s=np.full(b, k / 500.0), x_m=np.zeros(b), v_mps=rows[:, k, 0].copy(),
-        f_int_n=rows[:, k, 1].copy(), f_h_n=rows[:, k, 2].copy(),
+        t_s=np.full(b, k / 500.0),
+        x_m=np.zeros(b),
+        v_mps=rows[:, k, 0].copy(),
+        f_int_n=rows[:, k, 1].copy(),
+        f_h_n=rows[:, k, 2].copy(),
         truth=np.full(b, -1, dtype=np.int8),
-    )  # fmt: skip
+    )
 
 
 def run_source(src: MlpSource, sig: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -274,7 +290,7 @@ def test_subnormal_weights_are_flushed_on_the_real_time_path() -> None:
     m = model_from_bytes(encode_model(ks, bs, mean=MEAN, std=STD, window=60, rate_hz=500.0))
     tiny = np.finfo(np.float32).tiny
     assert any(((np.abs(k) < tiny) & (k != 0)).any() for k in ks)  # the file holds them
-    sig = (rng.normal(size=(1, 80, 3)) * STD + MEAN)
+    sig = rng.normal(size=(1, 80, 3)) * STD + MEAN
     src = MlpSource(m, 1)
     for table in src._runner.tables:
         assert table.dtype == np.float32

@@ -80,8 +80,19 @@ def test_pinned_orders_do_not_drift() -> None:
         755828109848996024,
     ]
     assert make_order(C3, 4, "shared", 0).conditions_by_slot == (
-        "C1", "C1", "C1", "C2", "C3", "C2", "C2", "C1", "C3", "C2", "C3", "C3",
-    )  # fmt: skip
+        "C1",
+        "C1",
+        "C1",
+        "C2",
+        "C3",
+        "C2",
+        "C2",
+        "C1",
+        "C3",
+        "C2",
+        "C3",
+        "C3",
+    )
 
 
 def test_participant_seed_is_a_stable_hash_of_seed_and_code() -> None:

@@ -54,7 +54,7 @@ def test_momentary_misclassification_is_removed() -> None:
     raw = [ID] * 300 + [DR] * 12 + [ID] * 300 + [DR] * 600 + [CO] * 100 + [ID] * 10 + [CO] * 600
     out = run(raw)
     assert out[:612] == [ID] * 612  # the blip never reaches the verdict
-    assert set(out[612 + 300 + 600 + 100:]) == {CO}  # the Idle dip at Contact onset is voted out
+    assert set(out[612 + 300 + 600 + 100 :]) == {CO}  # the Idle dip at Contact onset is voted out
     assert [out[k] for k in changes(out)] == [DR, CO]
 
 

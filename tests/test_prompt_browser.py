@@ -29,27 +29,55 @@ TABLE: list[tuple[PromptInputs, str, str, float | None]] = [
     (PromptInputs(controller=UP, phase=TrialPhase.HOMING), "homing", "Get ready", None),
     (PromptInputs(controller=UP, phase=TrialPhase.ARMED), "start", "START", None),
     (PromptInputs(controller=UP, phase=TrialPhase.DRIVING), "driving", "", None),
-    (PromptInputs(controller=UP, phase=TrialPhase.CONTACT, depth_m=0.002, target_depth_m=0.005),
-     "progress", "Drill", 0.4),  # fmt: skip
-    (PromptInputs(controller=UP, phase=TrialPhase.CONTACT, depth_m=0.009, target_depth_m=0.005),
-     "progress", "Drill", 1.0),  # fmt: skip
-    (PromptInputs(controller=UP, phase=TrialPhase.CONTACT, depth_m=-0.001), "progress", "Drill",
-     0.0),  # fmt: skip
+    (
+        PromptInputs(controller=UP, phase=TrialPhase.CONTACT, depth_m=0.002, target_depth_m=0.005),
+        "progress",
+        "Drill",
+        0.4,
+    ),
+    (
+        PromptInputs(controller=UP, phase=TrialPhase.CONTACT, depth_m=0.009, target_depth_m=0.005),
+        "progress",
+        "Drill",
+        1.0,
+    ),
+    (
+        PromptInputs(controller=UP, phase=TrialPhase.CONTACT, depth_m=-0.001),
+        "progress",
+        "Drill",
+        0.0,
+    ),
     (PromptInputs(controller=UP, phase=TrialPhase.TARGET), "retract", "RETRACT", None),
     (PromptInputs(controller=UP, phase=TrialPhase.RETRACTED), "rest", "Well done", None),
     (PromptInputs(controller=UP, phase=TrialPhase.DONE), "rest", "Well done", None),
     (PromptInputs(controller=UP, phase=TrialPhase.ABORTED), "stopped", "Trial stopped", None),
     (PromptInputs(controller=UP, phase=TrialPhase.FAULTED), "stopped", "Trial stopped", None),
-    (PromptInputs(controller=UP, phase=TrialPhase.DONE, session_status="paused"), "paused",
-     "Paused", None),  # fmt: skip
-    (PromptInputs(controller=UP, phase=TrialPhase.ARMED, session_status="paused"), "start",
-     "START", None),  # a running trial outranks the pause  # fmt: skip
+    (
+        PromptInputs(controller=UP, phase=TrialPhase.DONE, session_status="paused"),
+        "paused",
+        "Paused",
+        None,
+    ),
+    (
+        PromptInputs(controller=UP, phase=TrialPhase.ARMED, session_status="paused"),
+        "start",
+        "START",
+        None,
+    ),  # a running trial outranks the pause
     (PromptInputs(controller=UP, session_status="completed"), "complete", "Thank you", None),
-    (PromptInputs(controller=UP, phase=TrialPhase.CONTACT, latched=int(SafetyFlag.ESTOP)),
-     "fault", "STOP", None),  # fmt: skip
+    (
+        PromptInputs(controller=UP, phase=TrialPhase.CONTACT, latched=int(SafetyFlag.ESTOP)),
+        "fault",
+        "STOP",
+        None,
+    ),
     (PromptInputs(controller=UP, latched=int(SafetyFlag.FORCE_LIMIT)), "fault", "STOP", None),
-    (PromptInputs(controller=ControllerState.DOWN, phase=TrialPhase.ARMED), "fault",
-     "Please wait", None),  # fmt: skip
+    (
+        PromptInputs(controller=ControllerState.DOWN, phase=TrialPhase.ARMED),
+        "fault",
+        "Please wait",
+        None,
+    ),
 ]
 
 
@@ -68,8 +96,17 @@ def test_rest_screen_counts_trials_and_nothing_personal() -> None:
         PromptInputs(controller=UP, phase=TrialPhase.DONE, trial_number=3, n_trials=12)
     )
     assert prompt["detail"] == "Trial 3 of 12 done. Rest until the next one."
-    assert set(prompt) == {"screen", "title", "detail", "progress", "depth_mm", "target_mm",
-                           "phase", "label", "trial"}  # fmt: skip
+    assert set(prompt) == {
+        "screen",
+        "title",
+        "detail",
+        "progress",
+        "depth_mm",
+        "target_mm",
+        "phase",
+        "label",
+        "trial",
+    }
 
 
 # ---------------------------------------------------------------------------- the browser
@@ -77,6 +114,7 @@ def test_rest_screen_counts_trials_and_nothing_personal() -> None:
 
 def _luminance(rgb: tuple[int, int, int]) -> float:
     """WCAG 2 relative luminance of an sRGB colour."""
+
     def channel(c: int) -> float:
         s = c / 255.0
         return s / 12.92 if s <= 0.04045 else ((s + 0.055) / 1.055) ** 2.4
@@ -137,8 +175,9 @@ def test_the_page_goes_through_start_progress_retract_in_a_real_trial(
     consented = "2025-01-01T00:00:00Z"
     client.post("/api/participants", json={"code": "P-HIDDEN", "consented_at": consented})
     prot = client.post("/api/protocols", json={"name": "b", "conditions": ["C3"], "repetitions": 2})
-    session = client.post("/api/sessions", json={"participant_code": "P-HIDDEN",
-                                                 "protocol_id": prot.json()["id"]}).json()
+    session = client.post(
+        "/api/sessions", json={"participant_code": "P-HIDDEN", "protocol_id": prot.json()["id"]}
+    ).json()
     client.post(f"/api/sessions/{session['id']}/start").raise_for_status()
     trial_id = session["next_trial_id"]
     client.post(f"/api/trials/{trial_id}/arm").raise_for_status()
@@ -165,16 +204,30 @@ def test_the_page_goes_through_start_progress_retract_in_a_real_trial(
     last = {e["screen"]: e for e in log}
     samples = {
         "start": {"screen": "start", "title": "START", "detail": ""},
-        "progress": {"screen": "progress", "title": "Drill", "detail": "3.1 of 5.0 mm",
-                     "progress": 0.62},  # fmt: skip
+        "progress": {
+            "screen": "progress",
+            "title": "Drill",
+            "detail": "3.1 of 5.0 mm",
+            "progress": 0.62,
+        },
         "retract": {"screen": "retract", "title": "RETRACT", "detail": "Pull the drill back out"},
-        "rest": {"screen": "rest", "title": "Well done", "detail": "Trial 1 of 2 done. Rest "
-                 "until the next one.", "trial": {"number": 1, "of": 2}},  # fmt: skip
+        "rest": {
+            "screen": "rest",
+            "title": "Well done",
+            "detail": "Trial 1 of 2 done. Rest until the next one.",
+            "trial": {"number": 1, "of": 2},
+        },
         "paused": {"screen": "paused", "title": "Paused", "detail": "Take a break"},
-        "fault": {"screen": "fault", "title": "STOP",
-                  "detail": "Let go of the handle. The operator will help you."},
-        "waiting": {"screen": "waiting", "title": "Please wait",
-                    "detail": "The next trial starts soon"},
+        "fault": {
+            "screen": "fault",
+            "title": "STOP",
+            "detail": "Let go of the handle. The operator will help you.",
+        },
+        "waiting": {
+            "screen": "waiting",
+            "title": "Please wait",
+            "detail": "The next trial starts soon",
+        },
     }
     assert set(last) >= {"start", "progress", "retract", "rest"}
     for name, message in samples.items():
@@ -189,9 +242,11 @@ def test_the_page_goes_through_start_progress_retract_in_a_real_trial(
         assert style["size"] >= 0.12 * style["h"], (name, style)
         assert contrast(style["fg"], style["bg"]) >= 7.0, (name, style)  # WCAG AAA
         page.screenshot(path=str(SCREENSHOTS / f"prompt-{name}.png"))
-    bar = page.evaluate("m => { window.phrilabPrompt.render(m); "
-                        "return document.getElementById('fill').style.width; }",
-                        samples["progress"])  # fmt: skip
+    bar = page.evaluate(
+        "m => { window.phrilabPrompt.render(m); "
+        "return document.getElementById('fill').style.width; }",
+        samples["progress"],
+    )
     assert bar == "62%"
 
 

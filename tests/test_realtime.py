@@ -128,16 +128,21 @@ def test_host_jitter_runs_on_this_machine() -> None:
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "host_jitter.py"
     out = subprocess.run(
         [sys.executable, str(script), "--seconds", "0.3", "--json"],
-        capture_output=True, text=True, timeout=60, check=True,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     data = json.loads(out.stdout)
     assert 0.3 <= data["seconds"] < 0.6  # spun to the end (plus the last gap)
     assert data["cpu"] in os.sched_getaffinity(0) and data["gaps"] >= 0
     assert 0.0 <= data["stolen_fraction"] < 1.0
     bad = subprocess.run(
-        [sys.executable, str(script), "--seconds", "-1"], capture_output=True, text=True,
+        [sys.executable, str(script), "--seconds", "-1"],
+        capture_output=True,
+        text=True,
         timeout=60,
-    )  # fmt: skip
+    )
     assert bad.returncode == 2 and "seconds must be" in bad.stderr
 
 
@@ -165,12 +170,17 @@ def test_cycle_pattern_finds_the_position_a_rhythm_hits(tmp_path: Path) -> None:
     np.savez(path, compute=compute, seq=seq, t_s=t, late=np.zeros(n))
     out = subprocess.run(
         [sys.executable, str(cp.__file__), str(path), "--json"],
-        capture_output=True, text=True, timeout=60, check=True,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     assert [w["locked"] for w in json.loads(out.stdout)["windows"]] == [True, False]
     (tmp_path / "junk.npz").write_bytes(b"not numpy")
     bad = subprocess.run(
         [sys.executable, str(cp.__file__), str(tmp_path / "junk.npz")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "not a bench loop records file" in bad.stderr

@@ -138,13 +138,23 @@ def trial_id(engine: Any) -> int:
             name="p", conditions=[{"name": "C1"}], repetitions=1, order_policy="shared", seed=1
         )
         session = StudySession(
-            participant=participant, protocol=protocol, condition_order=["C1"], order_seed=1,
-            order_inputs={}, status=SessionStatus.RUNNING, station="test",
-        )  # fmt: skip
+            participant=participant,
+            protocol=protocol,
+            condition_order=["C1"],
+            order_seed=1,
+            order_inputs={},
+            status=SessionStatus.RUNNING,
+            station="test",
+        )
         trial = Trial(
-            session=session, slot=0, attempt=1, condition_name="C1", condition={"name": "C1"},
-            status=TrialStatus.ARMED, target_depth_m=0.005,
-        )  # fmt: skip
+            session=session,
+            slot=0,
+            attempt=1,
+            condition_name="C1",
+            condition={"name": "C1"},
+            status=TrialStatus.ARMED,
+            target_depth_m=0.005,
+        )
         s.add(trial)
         s.flush()
         return int(trial.id)
@@ -231,9 +241,11 @@ def test_truth_onset_skips_a_stale_first_record() -> None:
 
 
 def test_every_sample_of_the_trial_is_stored_and_the_trial_finished(
-    engine: Any, trial_id: int, writer: Callable[..., StreamWriter],
+    engine: Any,
+    trial_id: int,
+    writer: Callable[..., StreamWriter],
     make_recorder: Callable[..., Recorder],
-) -> None:  # fmt: skip
+) -> None:
     w = writer()
     listener = Collect()
     recorder = make_recorder(listener=listener)
@@ -283,9 +295,12 @@ def _finish_text(engine: Any, trial_id: int) -> str:
 
 
 def test_a_trial_finishes_only_once_its_late_phase_event_is_in(
-    engine: Any, trial_id: int, writer: Callable[..., StreamWriter],
-    make_recorder: Callable[..., Recorder], monkeypatch: pytest.MonkeyPatch,
-) -> None:  # fmt: skip
+    engine: Any,
+    trial_id: int,
+    writer: Callable[..., StreamWriter],
+    make_recorder: Callable[..., Recorder],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The controller publishes a cycle's record before its events, and the reader may see
     them a poll apart: the trial's last record waits for its phase event (the reason, and a
     finished trial has its events stored)."""
@@ -310,15 +325,21 @@ def test_a_trial_finishes_only_once_its_late_phase_event_is_in(
     assert done.status is TrialStatus.COMPLETED
     assert _finish_text(engine, trial_id) == "trial completed: done: retracted 6.0 mm"
     with Session(engine) as s:
-        codes = [e.code for e in s.scalars(select(Event).where(Event.trial_id == trial_id))
-                 if e.kind is DbEventKind.PHASE]  # fmt: skip
+        codes = [
+            e.code
+            for e in s.scalars(select(Event).where(Event.trial_id == trial_id))
+            if e.kind is DbEventKind.PHASE
+        ]
     assert codes == [code for _, code in PHASES]
 
 
 def test_a_trial_whose_phase_event_never_comes_finishes_after_the_wait(
-    engine: Any, trial_id: int, writer: Callable[..., StreamWriter],
-    make_recorder: Callable[..., Recorder], monkeypatch: pytest.MonkeyPatch,
-) -> None:  # fmt: skip
+    engine: Any,
+    trial_id: int,
+    writer: Callable[..., StreamWriter],
+    make_recorder: Callable[..., Recorder],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     monkeypatch.setattr(recorder_module, "FINISH_WAIT_S", 0.3)
     w = writer()
     recorder = make_recorder()
@@ -337,9 +358,13 @@ def test_a_trial_whose_phase_event_never_comes_finishes_after_the_wait(
 
 @pytest.mark.parametrize("with_log", [True, False], ids=["log-fills-the-hole", "gap-recorded"])
 def test_records_lost_in_the_ring_come_from_the_trial_log_or_are_a_recorded_gap(
-    engine: Any, trial_id: int, data_dir: Path, writer: Callable[..., StreamWriter],
-    make_recorder: Callable[..., Recorder], with_log: bool,
-) -> None:  # fmt: skip
+    engine: Any,
+    trial_id: int,
+    data_dir: Path,
+    writer: Callable[..., StreamWriter],
+    make_recorder: Callable[..., Recorder],
+    with_log: bool,
+) -> None:
     w = writer(capacity=64)
     recorder = make_recorder()
     recorder.start()
@@ -394,9 +419,12 @@ def test_restart_recovers_the_tail_from_the_trial_log(
 
 
 def test_recovery_reads_a_growing_log_once(
-    engine: Any, trial_id: int, data_dir: Path, make_recorder: Callable[..., Recorder],
+    engine: Any,
+    trial_id: int,
+    data_dir: Path,
+    make_recorder: Callable[..., Recorder],
     monkeypatch: pytest.MonkeyPatch,
-) -> None:  # fmt: skip
+) -> None:
     """A controller still writing the trial log while the server starts: the recovery's
     reading may be older than the file. What it stores and the outcome it decides come from
     one reading, so a trial is never finished from a later reading with none of its samples
@@ -443,9 +471,11 @@ def test_restart_with_an_unfinished_log_and_no_controller_faults_the_trial(
 
 
 def test_a_controller_that_dies_mid_trial_faults_it_with_what_arrived(
-    engine: Any, trial_id: int, writer: Callable[..., StreamWriter],
+    engine: Any,
+    trial_id: int,
+    writer: Callable[..., StreamWriter],
     make_recorder: Callable[..., Recorder],
-) -> None:  # fmt: skip
+) -> None:
     w = writer()
     recorder = make_recorder()
     recorder.start()
@@ -464,9 +494,11 @@ def test_a_controller_that_dies_mid_trial_faults_it_with_what_arrived(
 
 
 def test_stop_writes_everything_queued(
-    engine: Any, trial_id: int, writer: Callable[..., StreamWriter],
+    engine: Any,
+    trial_id: int,
+    writer: Callable[..., StreamWriter],
     make_recorder: Callable[..., Recorder],
-) -> None:  # fmt: skip
+) -> None:
     w = writer()
     recorder = make_recorder(flush_s=60.0)  # nothing would be written before stop
     recorder.start()

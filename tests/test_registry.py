@@ -29,10 +29,18 @@ def model_bytes(seed: int = 0, rate_hz: float = 500.0) -> bytes:
     ]
     biases = [np.zeros(b, "f4") for b in sizes[1:]]
     return encode_model(
-        kernels, biases, mean=np.zeros(3), std=np.ones(3), window=60, rate_hz=rate_hz,
-        info={"name": f"net{seed}", "validation": {"accuracy": 0.97},
-              "created": "2026-01-01T00:00:00+00:00"},  # the same bytes on every call
-    )  # fmt: skip
+        kernels,
+        biases,
+        mean=np.zeros(3),
+        std=np.ones(3),
+        window=60,
+        rate_hz=rate_hz,
+        info={
+            "name": f"net{seed}",
+            "validation": {"accuracy": 0.97},
+            "created": "2026-01-01T00:00:00+00:00",
+        },  # the same bytes on every call
+    )
 
 
 @pytest.fixture

@@ -19,8 +19,9 @@ def one(x: float) -> np.ndarray:
     return np.array([x])
 
 
-def step(s: Safety, v_adm: float, x: float = 0.1, v: float = 0.0, f_int: float = 0.0,
-         f_h: float = 0.0) -> tuple[float, SafetyFlag]:
+def step(
+    s: Safety, v_adm: float, x: float = 0.1, v: float = 0.0, f_int: float = 0.0, f_h: float = 0.0
+) -> tuple[float, SafetyFlag]:
     out = s.step(one(v_adm), one(x), one(v), one(f_int), one(f_h))
     return float(out[0]), SafetyFlag(int(s.flags[0]))
 
@@ -81,8 +82,7 @@ def test_estop_zeroes_v_ref_in_the_same_cycle_until_reset() -> None:
     assert F.ESTOP in SafetyFlag(int(s.flags[0])) and s.flags[1] == 0
     assert s.reasons[0] == "operator button"
     for _ in range(500):
-        out = s.step(np.array([0.2, 0.2]), np.full(2, 0.1), np.zeros(2), np.zeros(2),
-                     np.zeros(2))
+        out = s.step(np.array([0.2, 0.2]), np.full(2, 0.1), np.zeros(2), np.zeros(2), np.zeros(2))
         assert out[0] == 0.0
     s.reset(np.array([0]))
     out = s.step(np.array([0.2, 0.2]), np.full(2, 0.1), np.zeros(2), np.zeros(2), np.zeros(2))
@@ -180,8 +180,12 @@ def test_passivity_observer_quiet_for_a_passive_admittance(alpha: float) -> None
 
 @pytest.mark.parametrize(
     "kwargs, field",
-    [({"v_max_mps": 0.0}, "v_max_mps"), ({"a_max_mps2": float("nan")}, "a_max_mps2"),
-     ({"f_max_n": -1.0}, "f_max_n"), ({"x_min_m": 0.5, "x_max_m": 0.4}, "x_min_m")],
+    [
+        ({"v_max_mps": 0.0}, "v_max_mps"),
+        ({"a_max_mps2": float("nan")}, "a_max_mps2"),
+        ({"f_max_n": -1.0}, "f_max_n"),
+        ({"x_min_m": 0.5, "x_max_m": 0.4}, "x_min_m"),
+    ],
 )
 def test_limits_are_validated(kwargs: dict[str, float], field: str) -> None:
     with pytest.raises(InputError, match=field):

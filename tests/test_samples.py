@@ -72,7 +72,12 @@ def test_chunk_layout_is_header_then_little_endian_records() -> None:
     blob = encode_chunk(records, Codec.RAW)
     magic, schema, codec, reserved, itemsize, n = HEADER.unpack_from(blob)
     assert (magic, schema, codec, reserved, itemsize, n) == (
-        b"PHSC", SCHEMA_VERSION, 0, 0, RECORD_DTYPE.itemsize, 3
+        b"PHSC",
+        SCHEMA_VERSION,
+        0,
+        0,
+        RECORD_DTYPE.itemsize,
+        3,
     )
     payload = blob[HEADER.size :]
     # Independent reading of the first field: u8 little-endian seq at offset 0 of each record.
@@ -165,9 +170,14 @@ def test_appended_samples_load_in_seq_order(dbsession: Session, trial_id: int) -
         .order_by(SampleChunk.chunk_index)
     ).all()
     assert [tuple(c) for c in chunks] == [
-        (0, 0, 499), (1, 500, 699), (2, 700, 1199), (3, 1200, 1699),
-        (4, 1700, 2199), (5, 2200, 2699), (6, 2700, 2700),
-    ]  # fmt: skip
+        (0, 0, 499),
+        (1, 500, 699),
+        (2, 700, 1199),
+        (3, 1200, 1699),
+        (4, 1700, 2199),
+        (5, 2200, 2699),
+        (6, 2700, 2700),
+    ]
     trial = dbsession.get(Trial, trial_id)
     assert trial is not None and trial.n_samples == 2701 and trial.n_gaps == 0
     assert sum(len(c) for c in iter_samples(dbsession, trial_id, batch_chunks=2)) == 2701
@@ -288,13 +298,19 @@ def test_two_recorders_write_one_sqlite_file_at_once(tmp_path: Path) -> None:
 
 def _trial_in(dbsession: Session, code: str) -> int:
     protocol = dbsession.scalar(select(Protocol)) or Protocol(
-        name="p", conditions=[{"name": "C1"}], repetitions=1,
-        order_policy=OrderPolicy.SHARED, seed=1,
-    )  # fmt: skip
+        name="p",
+        conditions=[{"name": "C1"}],
+        repetitions=1,
+        order_policy=OrderPolicy.SHARED,
+        seed=1,
+    )
     session = StudySession(
-        participant=Participant(code=code), protocol=protocol,
-        condition_order=["C1"], order_seed=1, order_inputs={},
-    )  # fmt: skip
+        participant=Participant(code=code),
+        protocol=protocol,
+        condition_order=["C1"],
+        order_seed=1,
+        order_inputs={},
+    )
     trial = Trial(session=session, slot=0, condition_name="C1", condition={}, target_depth_m=0.005)
     dbsession.add(trial)
     dbsession.commit()

@@ -19,8 +19,9 @@ def _observe(st: object, scalar: bool) -> Observation:
     truth = st.truth  # type: ignore[attr-defined]
     if scalar:
         return Observation(*(float(v) for v in vals), truth=int(truth))
-    return Observation(*(np.array([v], dtype=float) for v in vals),
-                       truth=np.array([truth], dtype=np.int8))  # fmt: skip
+    return Observation(
+        *(np.array([v], dtype=float) for v in vals), truth=np.array([truth], dtype=np.int8)
+    )
 
 
 def _run(

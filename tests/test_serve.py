@@ -92,25 +92,50 @@ def test_serve_refuses_a_busy_port_and_bad_settings(tmp_path: Path) -> None:
         taken.listen(1)
         port = taken.getsockname()[1]
         done = subprocess.run(
-            [sys.executable, "-m", "phrilab", "serve", "--port", str(port),
-             "--data-dir", str(tmp_path)],
-            capture_output=True, text=True, timeout=60, check=False,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "phrilab",
+                "serve",
+                "--port",
+                str(port),
+                "--data-dir",
+                str(tmp_path),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
     assert done.returncode == 2
     assert f"phrilab serve: error: port {port} on 127.0.0.1 is in use" in done.stderr
     bad = subprocess.run(
         [sys.executable, "-m", "phrilab", "serve", "--rate", "750", "--data-dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert bad.returncode == 2 and "rate_hz must be 500 or 1000" in bad.stderr
     with socket.socket() as closed:  # a port nobody listens on
         closed.bind(("127.0.0.1", 0))
         dead = f"postgresql://nobody@127.0.0.1:{closed.getsockname()[1]}/phrilab"
     no_db = subprocess.run(
-        [sys.executable, "-m", "phrilab", "serve", "--database-url", dead,
-         "--data-dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "phrilab",
+            "serve",
+            "--database-url",
+            dead,
+            "--data-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert no_db.returncode == 2 and "phrilab serve: error: cannot open the database" in (
         no_db.stderr
     )

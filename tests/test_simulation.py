@@ -247,9 +247,21 @@ def test_paper_effects_come_out_of_the_physics() -> None:
 def test_simulate_cli_json_summary(tmp_path: Path) -> None:
     out = tmp_path / "s"
     proc = _cli(
-        "simulate", "--preset", "paper-training", "--participants", "1", "--reps", "1",
-        "--profile", "fast", "--conditions", "T1,T3", "--out", str(out), "--json",
-    )  # fmt: skip
+        "simulate",
+        "--preset",
+        "paper-training",
+        "--participants",
+        "1",
+        "--reps",
+        "1",
+        "--profile",
+        "fast",
+        "--conditions",
+        "T1,T3",
+        "--out",
+        str(out),
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["trials"] == 2
@@ -267,8 +279,14 @@ def test_user_material_drives_the_plant(tmp_path: Path) -> None:
     soft = replace(PRESETS["cardboard"], name="soft", k_e_npm=5000.0)
     path = tmp_path / "soft.json"
     path.write_text(json.dumps(soft.to_dict()))
-    spec = preset("paper-testing", participants=1, reps=1, profile="fast",
-                  conditions=("C1",), material=str(path))  # fmt: skip
+    spec = preset(
+        "paper-testing",
+        participants=1,
+        reps=1,
+        profile="fast",
+        conditions=("C1",),
+        material=str(path),
+    )
     run = simulate_study(spec, jobs=1).runs[0]
     assert run.outcome == "done"
 
@@ -280,8 +298,14 @@ def test_a_scene_placed_with_the_bit_in_the_material_stands_in_its_hole() -> Non
     from controller.sim.participant import FAST, draw_trial
     from controller.sim.plant import Plant, PlantConfig, Scene
 
-    scene = Scene(participant=FAST, intent=draw_trial(FAST, np.random.default_rng(1)),
-                  material=load_material("plywood"), rpm=2000.0, surface_m=0.2, seed=3)  # fmt: skip
+    scene = Scene(
+        participant=FAST,
+        intent=draw_trial(FAST, np.random.default_rng(1)),
+        material=load_material("plywood"),
+        rpm=2000.0,
+        surface_m=0.2,
+        seed=3,
+    )
     plant = Plant([scene], PlantConfig(rate_hz=500.0))
     plant.place(np.array([0.22]))
     assert plant.hole_m[0] == pytest.approx(0.02)

@@ -19,14 +19,25 @@ from controller.sources import (
 from controller.subtask import CONTACT, DRIVING, IDLE
 
 
-def obs(batch: int = 1, *, t: float = 0.0, x: float = 0.0, v: float | list[float] = 0.0,
-        f_int: float | list[float] = 0.0, f_h: float | list[float] = 0.0,
-        truth: list[int] | None = None) -> Observation:
+def obs(
+    batch: int = 1,
+    *,
+    t: float = 0.0,
+    x: float = 0.0,
+    v: float | list[float] = 0.0,
+    f_int: float | list[float] = 0.0,
+    f_h: float | list[float] = 0.0,
+    truth: list[int] | None = None,
+) -> Observation:
     def col(value: float | list[float]) -> np.ndarray:
         return np.broadcast_to(np.asarray(value, dtype=float), (batch,)).copy()
 
     return Observation(
-        t_s=col(t), x_m=col(x), v_mps=col(v), f_int_n=col(f_int), f_h_n=col(f_h),
+        t_s=col(t),
+        x_m=col(x),
+        v_mps=col(v),
+        f_int_n=col(f_int),
+        f_h_n=col(f_h),
         truth=np.array(truth if truth is not None else [-1] * batch, dtype=np.int8),
     )
 
@@ -64,8 +75,9 @@ def _ema_samples_to_cross(step: float, threshold: float, smooth_s: float) -> int
         (0.002, 10.0, 40.0, CONTACT, ("sep", 5.0)),  # F_h - F_int > 5 N: the workpiece resists
     ],
 )
-def test_rules_thresholds_on_synthetic_steps(v: float, f_int: float, f_h: float, label: int,
-                                             threshold: tuple[str, float] | None) -> None:
+def test_rules_thresholds_on_synthetic_steps(
+    v: float, f_int: float, f_h: float, label: int, threshold: tuple[str, float] | None
+) -> None:
     th = RuleThresholds()
     src = RulesSource(1, RATE, th)
     out = []
@@ -119,7 +131,7 @@ def test_signal_window_is_oldest_first_across_the_wrap() -> None:
         view = w.view()
         assert view.shape == (batch, length, len(FEATURES))
         kept = list(range(max(1, n - length + 1), n + 1))
-        tail = view[0, length - len(kept):]
+        tail = view[0, length - len(kept) :]
         assert tail[:, 0].tolist() == kept  # v, oldest first
         assert tail[:, 1].tolist() == [10 * k for k in kept]  # F_int
         assert tail[:, 2].tolist() == [100 * k for k in kept]  # F_h

@@ -25,8 +25,14 @@ from controller.stability import (
 )
 from phrilab.cli import main
 
-DEFAULT = ContactLoop(m_kg=50.0, alpha=0.85, robot_bandwidth_rad_s=60.0, robot_delay_s=0.01,
-                      human=(2.0, 20.0, 300.0), env=(0.0, 12000.0))
+DEFAULT = ContactLoop(
+    m_kg=50.0,
+    alpha=0.85,
+    robot_bandwidth_rad_s=60.0,
+    robot_delay_s=0.01,
+    human=(2.0, 20.0, 300.0),
+    env=(0.0, 12000.0),
+)
 
 
 def _routh_b_star(m: float, a: float, m_h: float, bb: float, kk: float) -> float:
@@ -68,8 +74,9 @@ def _sector_root_count(loop: ContactLoop, b: float, p: int, q: int) -> int:
     def mono(c: float, k: int) -> np.ndarray:  # c z^k, highest power first
         return np.concatenate([[c], np.zeros(k)])
 
-    left = np.polymul(np.polymul(mono(1.0, q), np.polyadd(mono(1.0, q), [a])),
-                      np.polyadd(mono(loop.m_kg, p), [b]))
+    left = np.polymul(
+        np.polymul(mono(1.0, q), np.polyadd(mono(1.0, q), [a])), np.polyadd(mono(loop.m_kg, p), [b])
+    )
     right = a * np.polyadd(np.polyadd(mono(m_h, 2 * q), mono(b_h + b_e, q)), [k_h + k_e])
     roots = np.roots(np.polyadd(left, right))
     return int(np.sum(np.abs(np.angle(roots)) <= math.pi / (2 * q) + 1e-12))
@@ -132,7 +139,7 @@ def _simulate(loop: ContactLoop, b: float, h_s: float, t_s: float) -> np.ndarray
         vr_del_next = vr[k + 1 - lag] if k + 1 >= lag else 0.0
         pulse = 1.0 if k * h_s < 0.02 else 0.0
         f = pulse - (m_h * a * (vr_del - v) + bb * v + kk * x)
-        history = float(np.dot(w_rev[n - 1 - k:], vr[:k])) if k else 0.0
+        history = float(np.dot(w_rev[n - 1 - k :], vr[:k])) if k else 0.0
         vr[k] = (f - c * history) / (c + b)
         v_next = v * decay + (1 - decay) * 0.5 * (vr_del + vr_del_next)
         x += 0.5 * h_s * (v + v_next)
@@ -148,8 +155,8 @@ def test_time_domain_grows_below_and_decays_above_b_star(alpha, factor, grows) -
     b_star = critical_damping(loop).b_critical_nspm
     h_s, t_s = 2e-4, 6.0
     x = _simulate(loop, factor * b_star, h_s, t_s)
-    early = np.abs(x[int(1.0 / h_s):int(2.0 / h_s)]).max()
-    late = np.abs(x[int(5.0 / h_s):]).max()
+    early = np.abs(x[int(1.0 / h_s) : int(2.0 / h_s)]).max()
+    late = np.abs(x[int(5.0 / h_s) :]).max()
     if grows:
         assert late > 1.5 * early
     else:
@@ -219,8 +226,24 @@ def test_critical_damping_without_a_threshold_raises() -> None:
 
 
 def test_cli_json(capsys) -> None:
-    code = main(["stability", "--m", "50", "--alpha", "0.85", "--robot-bandwidth", "60",
-                 "--robot-delay", "0.01", "--human", "2,20,300", "--env", "0,12000", "--json"])
+    code = main(
+        [
+            "stability",
+            "--m",
+            "50",
+            "--alpha",
+            "0.85",
+            "--robot-bandwidth",
+            "60",
+            "--robot-delay",
+            "0.01",
+            "--human",
+            "2,20,300",
+            "--env",
+            "0,12000",
+            "--json",
+        ]
+    )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert out["b_critical"] == pytest.approx(critical_damping(DEFAULT).b_critical_nspm)

@@ -25,10 +25,18 @@ from controller.statistics import (
 # Field, "Discovering Statistics Using SPSS" (3rd ed., 2009), Sec. 13: 8 celebrities x 4
 # bushtucker foods (stick insect, kangaroo testicle, fish eye, witchetty grub), time to retch, s.
 BUSHTUCKER = np.array(
-    [[8, 7, 1, 6], [9, 5, 2, 5], [6, 2, 3, 8], [5, 3, 1, 9],
-     [8, 4, 5, 8], [7, 5, 6, 7], [10, 2, 7, 2], [12, 6, 8, 1]],
+    [
+        [8, 7, 1, 6],
+        [9, 5, 2, 5],
+        [6, 2, 3, 8],
+        [5, 3, 1, 9],
+        [8, 4, 5, 8],
+        [7, 5, 6, 7],
+        [10, 2, 7, 2],
+        [12, 6, 8, 1],
+    ],
     dtype=float,
-)  # fmt: skip
+)
 
 
 def test_rm_anova_matches_the_published_textbook_example() -> None:

@@ -120,9 +120,13 @@ def test_no_warming_when_the_period_leaves_no_idle_time() -> None:
     fake = FakeClock()
     calls: list[int] = []
     fast = CycleTimer(
-        0.002, clock_ns=fake.clock, sleep_ns=fake.sleep, time_scale=5.0,
-        warm=lambda: calls.append(1), warm_lead_ns=300 * US,
-    )  # fmt: skip
+        0.002,
+        clock_ns=fake.clock,
+        sleep_ns=fake.sleep,
+        time_scale=5.0,
+        warm=lambda: calls.append(1),
+        warm_lead_ns=300 * US,
+    )
     assert fast.warm is None  # 400 us periods
     for _ in range(5):
         run_cycle(fast, fake, 50 * US)

@@ -50,10 +50,15 @@ def records(seed: int, n: int = 700, d: int = 150, c: int = 450) -> np.ndarray:
 
 def trials(n: int = 8) -> list[LabelledTrial]:
     return [
-        labelled_trial(records(i), key=f"t{i}", participant=f"P{i % 4}",
-                       condition=f"C{1 + i % 3}", rate_hz=RATE)
+        labelled_trial(
+            records(i),
+            key=f"t{i}",
+            participant=f"P{i % 4}",
+            condition=f"C{1 + i % 3}",
+            rate_hz=RATE,
+        )
         for i in range(n)
-    ]  # fmt: skip
+    ]
 
 
 QUICK = TrainConfig(epochs=2, dataset=DatasetConfig(stride=10, transform="asinh"), seed=3)
@@ -95,8 +100,9 @@ def test_l2_is_the_keras_kernel_regulariser() -> None:
             opt = torch.optim.Adam(n.parameters(), lr=1e-3, eps=1e-7)
             step_loss = regularised_loss(n(x), y, ks, 0.001)
         else:
-            opt = torch.optim.Adam([{"params": ks, "weight_decay": 0.002}, {"params": bs}],
-                                   lr=1e-3, eps=1e-7)  # fmt: skip
+            opt = torch.optim.Adam(
+                [{"params": ks, "weight_decay": 0.002}, {"params": bs}], lr=1e-3, eps=1e-7
+            )
             step_loss = torch.nn.functional.cross_entropy(n(x), y)
         opt.zero_grad()
         step_loss.backward()
@@ -162,8 +168,15 @@ def test_bad_hyper_parameters_are_refused() -> None:
     with pytest.raises(InputError, match="learning rate"):
         TrainConfig(lr=0.0)
     with pytest.raises(InputError, match="no windows of class"):
-        train([labelled_trial(records(i, c=10_000), key=f"x{i}", participant="P",
-                              condition="C1", rate_hz=RATE) for i in range(3)], QUICK)  # fmt: skip
+        train(
+            [
+                labelled_trial(
+                    records(i, c=10_000), key=f"x{i}", participant="P", condition="C1", rate_hz=RATE
+                )
+                for i in range(3)
+            ],
+            QUICK,
+        )
 
 
 @pytest.fixture
@@ -236,9 +249,24 @@ def test_train_register_stores_and_activates_the_model(
 
     url = f"sqlite:///{tmp_path / 'reg.db'}"
     out = tmp_path / "reg.phm"
-    args = ["train", "--data", str(folder), "--out", str(out), "--epochs", "1", "--stride", "10",
-            "--register", "--activate", "--name", "tiny", "--database-url", url,
-            "--json"]  # fmt: skip
+    args = [
+        "train",
+        "--data",
+        str(folder),
+        "--out",
+        str(out),
+        "--epochs",
+        "1",
+        "--stride",
+        "10",
+        "--register",
+        "--activate",
+        "--name",
+        "tiny",
+        "--database-url",
+        url,
+        "--json",
+    ]
     assert main(args) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["registry"]["active"] is True
@@ -248,6 +276,7 @@ def test_train_register_stores_and_activates_the_model(
         assert row.name == "tiny" and row.active and row.data == out.read_bytes()
         assert row.metrics is not None and "accuracy" in row.metrics
     engine.dispose()
-    assert main(["train", "--data", str(folder), "--out", str(tmp_path / "x.phm"),
-                 "--activate"]) == 2  # fmt: skip
+    assert (
+        main(["train", "--data", str(folder), "--out", str(tmp_path / "x.phm"), "--activate"]) == 2
+    )
     assert "--activate needs --register" in capsys.readouterr().err

@@ -38,18 +38,28 @@ def test_full_trial_with_a_calibrated_surface() -> None:
     assert life.phase[0] == P.NONE
     life.arm(np.array([0]), surface_m=np.array([0.2]))
     assert life.phase[0] == P.HOMING
-    phases = script(life, [
-        (IDLE, 0.03, 10),  # still away from home
-        (IDLE, 0.001, 5),  # within 2 mm of home: START shown
-        (DRIVING, 0.1, 20),
-        (CONTACT, 0.199, 5),  # contact detected before the calibrated surface: depth 0
-        (CONTACT, 0.203, 5),
-        (CONTACT, 0.2051, 5),  # 5.1 mm below the surface
-        (CONTACT, 0.199, 5),  # out by 1 mm only
-        (DRIVING, 0.196, 250),  # 4 mm out: retracted, then 0.5 s rest
-    ])
-    assert distinct(phases) == [P.HOMING, P.ARMED, P.DRIVING, P.CONTACT, P.TARGET,
-                                P.RETRACTED, P.DONE]
+    phases = script(
+        life,
+        [
+            (IDLE, 0.03, 10),  # still away from home
+            (IDLE, 0.001, 5),  # within 2 mm of home: START shown
+            (DRIVING, 0.1, 20),
+            (CONTACT, 0.199, 5),  # contact detected before the calibrated surface: depth 0
+            (CONTACT, 0.203, 5),
+            (CONTACT, 0.2051, 5),  # 5.1 mm below the surface
+            (CONTACT, 0.199, 5),  # out by 1 mm only
+            (DRIVING, 0.196, 250),  # 4 mm out: retracted, then 0.5 s rest
+        ],
+    )
+    assert distinct(phases) == [
+        P.HOMING,
+        P.ARMED,
+        P.DRIVING,
+        P.CONTACT,
+        P.TARGET,
+        P.RETRACTED,
+        P.DONE,
+    ]
     assert phases[14] == P.ARMED and phases[15] == P.DRIVING
     assert phases.index(P.TARGET) == 15 + 20 + 10  # first cycle at 5.1 mm
     assert life.ref_m[0] == 0.2  # depth from the calibrated surface
@@ -121,8 +131,12 @@ def test_homing_command_moves_toward_home_speed_limited() -> None:
 
 @pytest.mark.parametrize(
     "kwargs, field",
-    [({"target_depth_m": 0.0}, "target_depth_m"), ({"rest_s": float("inf")}, "rest_s"),
-     ({"target_depth_m": 0.06}, "beyond 50 mm"), ({"timeout_s": -1.0}, "timeout_s")],
+    [
+        ({"target_depth_m": 0.0}, "target_depth_m"),
+        ({"rest_s": float("inf")}, "rest_s"),
+        ({"target_depth_m": 0.06}, "beyond 50 mm"),
+        ({"timeout_s": -1.0}, "timeout_s"),
+    ],
 )
 def test_settings_are_validated(kwargs: dict[str, float], field: str) -> None:
     with pytest.raises(InputError, match=field):

@@ -97,9 +97,24 @@ def state_bytes(
     version: int = 1,
 ) -> bytes:
     body = struct.pack(
-        STATE_FMT[:-1], b"PR", version, 1, seq, ack, period_us, fault, status, truth,
-        t_s, x_m, v_mps, f_int_n, f_h_n, surface_x_m, v_cmd_mps,
-    )  # fmt: skip
+        STATE_FMT[:-1],
+        b"PR",
+        version,
+        1,
+        seq,
+        ack,
+        period_us,
+        fault,
+        status,
+        truth,
+        t_s,
+        x_m,
+        v_mps,
+        f_int_n,
+        f_h_n,
+        surface_x_m,
+        v_cmd_mps,
+    )
     return body + struct.pack("<I", zlib.crc32(body))
 
 
@@ -189,7 +204,7 @@ PACKETS = [
         f_h_n=41.0,
         surface_x_m=0.2,
         v_cmd_mps=0.004,
-    ),  # fmt: skip
+    ),
     StatePacket(seq=0xFFFF_FFFF, ack_seq=0, period_us=1000),  # NaN forces and surface
     CommandPacket(seq=7, ack_seq=123456, v_ref_mps=0.0321, phase=PHASE.CONTACT, flags=FLAG_ESTOP),
     CommandPacket(seq=1, ack_seq=2, v_ref_mps=-0.5, phase=PHASE.NONE, flags=FLAG_RESET),
@@ -215,15 +230,29 @@ def test_layouts_match_the_documented_formats() -> None:
     assert len(state.pack()) == STATE_SIZE == struct.calcsize(STATE_FMT) == 84
     assert raw[:3] == (b"PR", 1, 1)
     assert raw[3:16] == (
-        state.seq, state.ack_seq, state.period_us, state.fault, state.status, state.truth,
-        state.t_s, state.x_m, state.v_mps, state.f_int_n, state.f_h_n, state.surface_x_m,
+        state.seq,
+        state.ack_seq,
+        state.period_us,
+        state.fault,
+        state.status,
+        state.truth,
+        state.t_s,
+        state.x_m,
+        state.v_mps,
+        state.f_int_n,
+        state.f_h_n,
+        state.surface_x_m,
         state.v_cmd_mps,
-    )  # fmt: skip
+    )
     cmd = PACKETS[2]
     assert len(cmd.pack()) == COMMAND_SIZE == struct.calcsize(COMMAND_FMT) == 28
     assert read_command(cmd.pack()) == {
-        "seq": 7, "ack": 123456, "flags": FLAG_ESTOP, "phase": PHASE.CONTACT, "v": 0.0321,
-    }  # fmt: skip
+        "seq": 7,
+        "ack": 123456,
+        "flags": FLAG_ESTOP,
+        "phase": PHASE.CONTACT,
+        "v": 0.0321,
+    }
     hello = struct.unpack(SESSION_FMT, PACKETS[4].pack())
     assert len(PACKETS[4].pack()) == SESSION_SIZE == 16
     assert hello[:5] == (b"PR", 1, HELLO, 0, 2000)
@@ -264,8 +293,13 @@ def test_size_version_and_garbage_checks() -> None:
         for _ in range(50):
             assert packet_error(rng.integers(0, 256, n, dtype=np.uint8).tobytes()) is not None
     assert set(REJECT_REASONS) == {
-        "truncated", "oversized", "bad_magic", "bad_version", "wrong_type", "bad_checksum",
-    }  # fmt: skip
+        "truncated",
+        "oversized",
+        "bad_magic",
+        "bad_version",
+        "wrong_type",
+        "bad_checksum",
+    }
 
 
 @pytest.mark.parametrize(
@@ -377,10 +411,20 @@ def test_driver_accounting_of_every_bad_packet(scripted: tuple[ScriptedRobot, Ud
     robot.send(state_bytes(99))  # older: stale
     robot.send(
         state_bytes(
-            105, ack=3, fault=FAULT_ESTOP, status=STATUS_SIM, truth=2, t_s=1.5, x_m=0.2031,
-            v_mps=-0.01, f_int_n=-2.5, f_h_n=30.0, surface_x_m=0.2, v_cmd_mps=0.003,
+            105,
+            ack=3,
+            fault=FAULT_ESTOP,
+            status=STATUS_SIM,
+            truth=2,
+            t_s=1.5,
+            x_m=0.2031,
+            v_mps=-0.01,
+            f_int_n=-2.5,
+            f_h_n=30.0,
+            surface_x_m=0.2,
+            v_cmd_mps=0.003,
         )
-    )  # fmt: skip
+    )
     state = d.read_state(READ_S)
     assert (state.seq, state.t_s, state.x_m, state.v_mps) == (105, 1.5, 0.2031, -0.01)
     assert (state.f_int_n, state.f_h_n, state.truth, state.fault) == (-2.5, 30.0, 2, FAULT_ESTOP)
@@ -417,8 +461,12 @@ def test_driver_commands_answer_the_newest_state(scripted: tuple[ScriptedRobot, 
     d.show(PHASE.ARMED)
     assert d.send_command(0.1) == 0.1
     assert read_command(robot.receive()) == {
-        "seq": 1, "ack": 101, "flags": 0, "phase": PHASE.ARMED, "v": 0.1
-    }  # fmt: skip
+        "seq": 1,
+        "ack": 101,
+        "flags": 0,
+        "phase": PHASE.ARMED,
+        "v": 0.1,
+    }
     # The driver's own limits: |v| <= max_speed, non-finite -> 0, e-stop -> 0, reset -> 0.
     assert d.send_command(0.9) == 0.5
     assert read_command(robot.receive())["v"] == 0.5
@@ -427,8 +475,12 @@ def test_driver_commands_answer_the_newest_state(scripted: tuple[ScriptedRobot, 
     d.set_estop(True)
     assert d.send_command(0.1) == 0.0
     assert read_command(robot.receive()) == {
-        "seq": 4, "ack": 101, "flags": FLAG_ESTOP, "phase": PHASE.ARMED, "v": 0.0
-    }  # fmt: skip
+        "seq": 4,
+        "ack": 101,
+        "flags": FLAG_ESTOP,
+        "phase": PHASE.ARMED,
+        "v": 0.0,
+    }
     d.set_estop(False)
     d.request_reset()
     assert d.send_command(0.1) == 0.0
@@ -583,9 +635,11 @@ def test_peer_rules_step_by_step(stepped: Controller) -> None:
 
 
 def _run_peer_against(
-    peer: RobotPeer, answer: Callable[[int, StatePacket], float | None], n: int,
+    peer: RobotPeer,
+    answer: Callable[[int, StatePacket], float | None],
+    n: int,
     delay_s: float = 0.0,
-) -> list[StatePacket]:  # fmt: skip
+) -> list[StatePacket]:
     """peer.run() in a thread, this thread the controller: HELLO, then n states, each
     answered (after delay_s) with answer(i, state) unless that is None."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -652,8 +706,12 @@ def test_peer_run_gives_the_numbers_of_step() -> None:
     assert [s.seq for s in live] == [s.seq for s in stepped]
     for a, b in zip(live, stepped, strict=True):
         assert (a.x_m, a.v_mps, a.v_cmd_mps, a.f_int_n, a.t_s) == (
-            b.x_m, b.v_mps, b.v_cmd_mps, b.f_int_n, b.t_s,
-        )  # fmt: skip
+            b.x_m,
+            b.v_mps,
+            b.v_cmd_mps,
+            b.f_int_n,
+            b.t_s,
+        )
     # the commands moved the robot: the check above compared something
     assert len({round(s.v_cmd_mps, 6) for s in live}) >= 5
 

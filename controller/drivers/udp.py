@@ -129,10 +129,23 @@ class StatePacket:
 
     def pack(self) -> bytes:
         body = STATE_BODY.pack(
-            MAGIC, VERSION, STATE, self.seq & _U32, self.ack_seq & _U32, self.period_us,
-            self.fault, self.status, self.truth, self.t_s, self.x_m, self.v_mps,
-            self.f_int_n, self.f_h_n, self.surface_x_m, self.v_cmd_mps,
-        )  # fmt: skip
+            MAGIC,
+            VERSION,
+            STATE,
+            self.seq & _U32,
+            self.ack_seq & _U32,
+            self.period_us,
+            self.fault,
+            self.status,
+            self.truth,
+            self.t_s,
+            self.x_m,
+            self.v_mps,
+            self.f_int_n,
+            self.f_h_n,
+            self.surface_x_m,
+            self.v_cmd_mps,
+        )
         return body + CRC.pack(zlib.crc32(body))
 
 
@@ -148,9 +161,15 @@ class CommandPacket:
 
     def pack(self) -> bytes:
         body = COMMAND_BODY.pack(
-            MAGIC, VERSION, COMMAND, self.seq & _U32, self.ack_seq & _U32, self.flags,
-            self.phase, self.v_ref_mps,
-        )  # fmt: skip
+            MAGIC,
+            VERSION,
+            COMMAND,
+            self.seq & _U32,
+            self.ack_seq & _U32,
+            self.flags,
+            self.phase,
+            self.v_ref_mps,
+        )
         return body + CRC.pack(zlib.crc32(body))
 
 

@@ -259,14 +259,22 @@ class RobotPeer:
                 clock = self._robot_clock
                 boxes = (
                     NetFTEmulator(
-                        lambda: self._forces_int, host=cfg.host, port=cfg.netft_ports[0],
-                        rate_hz=box_rate_hz, name="interaction", clock=clock,
+                        lambda: self._forces_int,
+                        host=cfg.host,
+                        port=cfg.netft_ports[0],
+                        rate_hz=box_rate_hz,
+                        name="interaction",
+                        clock=clock,
                     ),
                     NetFTEmulator(
-                        lambda: self._forces_h, host=cfg.host, port=cfg.netft_ports[1],
-                        rate_hz=box_rate_hz, name="human", clock=clock,
+                        lambda: self._forces_h,
+                        host=cfg.host,
+                        port=cfg.netft_ports[1],
+                        rate_hz=box_rate_hz,
+                        name="human",
+                        clock=clock,
                     ),
-                )  # fmt: skip
+                )
                 self.boxes = boxes
                 boxes[0].open()
                 boxes[1].open()
@@ -419,10 +427,25 @@ class RobotPeer:
         if self._limited:
             status |= STATUS_LIMITED
         STATE_BODY.pack_into(
-            self._out, 0, MAGIC, VERSION, STATE, self._seq, self._last_cmd_seq,
-            self._period_us, self._fault, status, state.truth, state.t_s, state.x_m,
-            state.v_mps, f_int, f_h, state.surface_x_m, self._v_apply,
-        )  # fmt: skip
+            self._out,
+            0,
+            MAGIC,
+            VERSION,
+            STATE,
+            self._seq,
+            self._last_cmd_seq,
+            self._period_us,
+            self._fault,
+            status,
+            state.truth,
+            state.t_s,
+            state.x_m,
+            state.v_mps,
+            f_int,
+            f_h,
+            state.surface_x_m,
+            self._v_apply,
+        )
         CRC.pack_into(self._out, STATE_BODY.size, zlib.crc32(self._out_crc_view))
         try:
             sock.sendto(self._out, client)

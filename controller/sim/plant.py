@@ -41,9 +41,19 @@ from controller.wire import PHASE
 # Participant activity codes (internal).
 WAIT, REACT, REACH, GRASP, APPROACH, PAUSE, FINAL, CREEP, PUSH, SEEN, RETRACT, HOLD = range(12)
 ACTIVITY_NAMES = (
-    "wait", "react", "reach", "grasp", "approach", "pause", "final", "creep", "push",
-    "retract-react", "retract", "hold",
-)  # fmt: skip
+    "wait",
+    "react",
+    "reach",
+    "grasp",
+    "approach",
+    "pause",
+    "final",
+    "creep",
+    "push",
+    "retract-react",
+    "retract",
+    "hold",
+)
 CREEP_MPS = 0.005  # final approach ended short of the surface: inch forward until contact
 FEEL_N = 1.5  # contact force a participant notices while approaching
 PUSH_CREEP_NPS = 3.0  # how much harder people push per second of drilling

@@ -181,7 +181,7 @@ def make_source(labels: str, batch: int, rate_hz: float) -> SubtaskSource:
         return OracleSource(batch)
     if labels == "rules":
         return RulesSource(batch, rate_hz)
-    from controller.mlp import MlpSource, load_model  # noqa: PLC0415 (only when asked for)
+    from controller.mlp import MlpSource, load_model  # only when asked for
 
     return MlpSource(load_model(labels, rate_hz=rate_hz), batch, batch_invariant=True)
 
@@ -192,7 +192,7 @@ def check_labels(labels: str, rate_hz: float) -> None:
         return
     if not Path(labels).suffix:
         raise InputError(f"unknown labels {labels!r} (oracle, rules, or a model file)")
-    from controller.mlp import load_model  # noqa: PLC0415
+    from controller.mlp import load_model
 
     load_model(labels, rate_hz=rate_hz)
 
@@ -316,7 +316,7 @@ def simulate_study(
 
 def analysis_metrics(records: np.ndarray, rate_hz: float) -> dict[str, float | None] | None:
     """The paper's metrics on the ground-truth segments (None if a segment is missing)."""
-    from controller.metrics import signals_from_records, signals_metrics  # noqa: PLC0415
+    from controller.metrics import signals_from_records, signals_metrics
 
     try:
         m = signals_metrics(signals_from_records(records))

@@ -27,33 +27,37 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def random_model(seed: int = 1) -> Any:
     """A model of the paper's shape with Glorot-uniform weights and plausible statistics."""
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from controller.mlp import encode_model, model_from_bytes  # noqa: PLC0415
+    from controller.mlp import encode_model, model_from_bytes
 
     rng = np.random.default_rng(seed)
     shapes = [(180, 75)] + [(75, 75)] * 4 + [(75, 3)]
     kernels = [
-        rng.uniform(-1, 1, s).astype(np.float32) * np.float32(np.sqrt(6 / sum(s)))
-        for s in shapes
+        rng.uniform(-1, 1, s).astype(np.float32) * np.float32(np.sqrt(6 / sum(s))) for s in shapes
     ]
     biases = [rng.normal(0, 0.05, s[1]).astype(np.float32) for s in shapes]
     data = encode_model(
-        kernels, biases, mean=np.array([0.02, 10.0, 12.0]), std=np.array([0.03, 12.0, 12.0]),
-        window=60, rate_hz=500.0, info={"note": "random weights (bench)"},
-    )  # fmt: skip
+        kernels,
+        biases,
+        mean=np.array([0.02, 10.0, 12.0]),
+        std=np.array([0.03, 12.0, 12.0]),
+        window=60,
+        rate_hz=500.0,
+        info={"note": "random weights (bench)"},
+    )
     return model_from_bytes(data, "random model")
 
 
 def measure(model: Any, windows: int, seed: int = 1) -> dict[str, Any]:
-    import time  # noqa: PLC0415
+    import time
 
-    import numpy as np  # noqa: PLC0415
-    import torch  # noqa: PLC0415
+    import numpy as np
+    import torch
 
-    from controller.mlp import MlpSource  # noqa: PLC0415
-    from controller.sources import Observation  # noqa: PLC0415
-    from server.training import torch_reference  # noqa: PLC0415
+    from controller.mlp import MlpSource
+    from controller.sources import Observation
+    from server.training import torch_reference
 
     torch.set_num_threads(1)
     ref = torch_reference(model)
@@ -65,9 +69,13 @@ def measure(model: Any, windows: int, seed: int = 1) -> dict[str, Any]:
         z = rng.normal(size=3) * scale + model.mean
         one = np.zeros(1)
         return Observation(
-            t_s=one + k / model.rate_hz, x_m=one.copy(), v_mps=z[:1], f_int_n=z[1:2],
-            f_h_n=z[2:], truth=np.full(1, -1, dtype=np.int8),
-        )  # fmt: skip
+            t_s=one + k / model.rate_hz,
+            x_m=one.copy(),
+            v_mps=z[:1],
+            f_int_n=z[1:2],
+            f_h_n=z[2:],
+            truth=np.full(1, -1, dtype=np.int8),
+        )
 
     for k in range(model.window):
         src.update(obs(k))
@@ -110,8 +118,8 @@ def measure(model: Any, windows: int, seed: int = 1) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.errors import InputError  # noqa: PLC0415
-    from controller.mlp import load_model  # noqa: PLC0415
+    from controller.errors import InputError
+    from controller.mlp import load_model
 
     if args.windows < 100:
         raise InputError("--windows must be at least 100")

@@ -31,9 +31,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=20.0, help="measured time per case")
     parser.add_argument("--clients", type=int, default=2, help="browser pages in the 2nd case")
     parser.add_argument(
-        "--source", choices=("oracle", "model"), default="oracle",
+        "--source",
+        choices=("oracle", "model"),
+        default="oracle",
         help="subtask source: the simulation's truth (default) or a random-weight MLP",
-    )  # fmt: skip
+    )
     parser.add_argument("--update-hz", type=float, default=25.0, help="live view push rate")
     parser.add_argument("--json", action="store_true")
 
@@ -77,7 +79,7 @@ def _descendants(root: int, name: str) -> set[int]:
 
 
 def _pct(a: Any) -> dict[str, float]:
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
     if a.size == 0:
         return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
@@ -87,12 +89,12 @@ def _pct(a: Any) -> dict[str, float]:
 
 def _case(client: Any, tmp: Path, name: str, args: argparse.Namespace, arm: Any) -> dict[str, Any]:
     """One measured stretch: a reader process records every cycle; trials back to back."""
-    import multiprocessing  # noqa: PLC0415
+    import multiprocessing
 
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from controller.stream import stream_name  # noqa: PLC0415
-    from phrilab.benches.loop import _reader  # noqa: PLC0415
+    from controller.stream import stream_name
+    from phrilab.benches.loop import _reader
 
     out = tmp / f"{name}.npz"
     reader = multiprocessing.get_context("spawn").Process(
@@ -128,14 +130,14 @@ def _case(client: Any, tmp: Path, name: str, args: argparse.Namespace, arm: Any)
 
 
 def measure(args: argparse.Namespace) -> dict[str, Any]:
-    from playwright.sync_api import sync_playwright  # noqa: PLC0415
+    from playwright.sync_api import sync_playwright
 
-    from controller.conditions import library  # noqa: PLC0415
-    from controller.errors import InputError  # noqa: PLC0415
-    from phrilab.benches import stop_process  # noqa: PLC0415
-    from phrilab.benches.loop import _wait_for, random_model, start_controller  # noqa: PLC0415
-    from phrilab.browser import chromium_path, launch  # noqa: PLC0415
-    from server.liveview import PLOTS, LiveView  # noqa: PLC0415
+    from controller.conditions import library
+    from controller.errors import InputError
+    from phrilab.benches import stop_process
+    from phrilab.benches.loop import _wait_for, random_model, start_controller
+    from phrilab.browser import chromium_path, launch
+    from server.liveview import PLOTS, LiveView
 
     chromium_path()  # fail early, with the fix, if it is not installed
     if args.clients < 0:
@@ -153,8 +155,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
 
         def arm() -> None:
             trial[0] += 1
-            client.request("arm", trial_id=trial[0], condition=cond, target_depth_m=0.005,
-                           **source)  # fmt: skip
+            client.request("arm", trial_id=trial[0], condition=cond, target_depth_m=0.005, **source)
 
         without = _case(client, tmp, "without", args, arm)
         me = os.getpid()
@@ -167,8 +168,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                 for page in pages:
                     page.wait_for_function(
                         "n => Object.keys(window.__viserTestpoints?.uplots ?? {}).length === n",
-                        arg=len(PLOTS), timeout=60_000,
-                    )  # fmt: skip
+                        arg=len(PLOTS),
+                        timeout=60_000,
+                    )
                 _wait_for(lambda: live.stats()["clients"] == args.clients, 30.0, "the pages")
                 chrome = _descendants(me, "chrom")
                 cpu0, own0, t0 = _cpu_s(chrome), os.times(), time.monotonic()
@@ -181,11 +183,10 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                     "pushes_per_s": (live.pushes - pushes0) / dt,
                     "skipped_ticks": live.skipped_ticks - skipped0,
                     "errors": live.errors,
-                    "server_process_cpu_cores": (
-                        own1.user + own1.system - own0.user - own0.system
-                    ) / dt,
+                    "server_process_cpu_cores": (own1.user + own1.system - own0.user - own0.system)
+                    / dt,
                     "browsers_cpu_cores": (_cpu_s(_descendants(me, "chrom")) - cpu0) / dt,
-                }  # fmt: skip
+                }
             finally:
                 browser.close()
         client.request("shutdown")
@@ -212,8 +213,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"controller at {out['rate_hz']:g} Hz, {out['seconds']:g} s per case, "
-          f"source {out['source']}, {out['cpus']} CPUs")  # fmt: skip
+    print(
+        f"controller at {out['rate_hz']:g} Hz, {out['seconds']:g} s per case, "
+        f"source {out['source']}, {out['cpus']} CPUs"
+    )
     for key, case in out.items():
         if not isinstance(case, dict):
             continue

@@ -55,9 +55,9 @@ def _free_port() -> int:
 
 def random_model(path: Path, rate_hz: float, seed: int = 0) -> Path:
     """A model file with random weights of the paper's shape (180-75x5-3)."""
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from controller.mlp import encode_model, write_model  # noqa: PLC0415
+    from controller.mlp import encode_model, write_model
 
     rng = np.random.default_rng(seed)
     sizes = [180, 75, 75, 75, 75, 75, 3]
@@ -67,9 +67,14 @@ def random_model(path: Path, rate_hz: float, seed: int = 0) -> Path:
     ]
     biases = [np.zeros(b, "f4") for b in sizes[1:]]
     data = encode_model(
-        kernels, biases, mean=np.zeros(3), std=np.ones(3), window=60, rate_hz=rate_hz,
+        kernels,
+        biases,
+        mean=np.zeros(3),
+        std=np.ones(3),
+        window=60,
+        rate_hz=rate_hz,
         info={"name": "random weights (benchmark)"},
-    )  # fmt: skip
+    )
     return write_model(path, data)
 
 
@@ -79,9 +84,9 @@ _KEPT = {"compute_us": "compute", "lateness_us": "late", "t_s": "t_s", "seq": "s
 
 def _reader(name: str, seconds: float, out: str) -> None:
     """Another process: read every record of the stream for `seconds`; save timings."""
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from controller.stream import StreamReader  # noqa: PLC0415
+    from controller.stream import StreamReader
 
     reader = StreamReader(name, start="newest")
     kept: dict[str, list[Any]] = {field: [] for field in _KEPT.values()}
@@ -124,13 +129,25 @@ def start_controller(
 ) -> tuple[subprocess.Popen[bytes], Any]:
     """`phrilab controller` on data_dir (fast simulated participant) and a ChannelClient to
     it, once it answers its channel (RuntimeError after 30 s, the process killed)."""
-    from controller.channel import ChannelClient  # noqa: PLC0415
+    from controller.channel import ChannelClient
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "phrilab", "controller", "--data-dir", str(data_dir),
-         "--rate", f"{rate_hz:g}", "--sim-participant", "fast", *extra],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "phrilab",
+            "controller",
+            "--data-dir",
+            str(data_dir),
+            "--rate",
+            f"{rate_hz:g}",
+            "--sim-participant",
+            "fast",
+            *extra,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     client = ChannelClient(data_dir)
     try:
         _wait_for(client.answers, 30.0, "the controller")
@@ -142,11 +159,11 @@ def start_controller(
 
 
 def measure(args: argparse.Namespace) -> dict[str, Any]:
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from controller.channel import ChannelError  # noqa: PLC0415
-    from controller.conditions import library  # noqa: PLC0415
-    from controller.stream import stream_name  # noqa: PLC0415
+    from controller.channel import ChannelError
+    from controller.conditions import library
+    from controller.stream import stream_name
 
     tmp = Path(tempfile.mkdtemp(prefix="phrilab-bench-loop-"))
     model = Path(args.model) if args.model else random_model(tmp / "random.phm", args.rate)
@@ -156,10 +173,22 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         if args.robot == "udp":
             port = _free_port()
             peer = subprocess.Popen(
-                [sys.executable, "-m", "phrilab", "sim-robot", "--listen", f"127.0.0.1:{port}",
-                 "--rate", f"{args.rate:g}", "--participant", "fast", "--realtime"],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            )  # fmt: skip
+                [
+                    sys.executable,
+                    "-m",
+                    "phrilab",
+                    "sim-robot",
+                    "--listen",
+                    f"127.0.0.1:{port}",
+                    "--rate",
+                    f"{args.rate:g}",
+                    "--participant",
+                    "fast",
+                    "--realtime",
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
             procs.append(peer)
             robot = f"udp://127.0.0.1:{port}"
             time.sleep(1.0)
@@ -188,8 +217,14 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                     client.request("reset")
                 trial += 1
                 try:
-                    client.request("arm", trial_id=trial, condition=cond, target_depth_m=0.005,
-                                   source="model", model=str(model))  # fmt: skip
+                    client.request(
+                        "arm",
+                        trial_id=trial,
+                        condition=cond,
+                        target_depth_m=0.005,
+                        source="model",
+                        model=str(model),
+                    )
                     trials += 1
                 except ChannelError as exc:
                     # a safety stop or a robot fault since the status: reset, arm again

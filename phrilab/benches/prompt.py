@@ -121,13 +121,24 @@ def measure(cfg: PromptBenchConfig) -> dict[str, Any]:
     base = f"http://127.0.0.1:{port}"
     with tempfile.TemporaryDirectory(prefix="phrilab-bench-prompt-") as tmp:
         argv = [
-            sys.executable, "-m", "phrilab", "serve", "--port", str(port),
-            "--data-dir", str(Path(tmp) / "data"), "--rate", str(cfg.rate_hz),
-            "--sim-participant", "fast", "--time-scale", repr(cfg.time_scale),
-        ] + ([] if cfg.realtime else ["--no-realtime"])  # fmt: skip
+            sys.executable,
+            "-m",
+            "phrilab",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(Path(tmp) / "data"),
+            "--rate",
+            str(cfg.rate_hz),
+            "--sim-participant",
+            "fast",
+            "--time-scale",
+            repr(cfg.time_scale),
+        ] + ([] if cfg.realtime else ["--no-realtime"])
         env = {k: v for k, v in os.environ.items() if not k.startswith("PHRILAB_")}
         env["PHRILAB_OPERATOR_TOKEN"] = token
-        log = open(Path(tmp) / "serve.log", "wb")  # noqa: SIM115
+        log = open(Path(tmp) / "serve.log", "wb")
         proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
         api = httpx.Client(
             base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=15.0
@@ -166,8 +177,8 @@ def measure(cfg: PromptBenchConfig) -> dict[str, Any]:
         return None if ms is None else ms * 1e6 + offset_ns
 
     lat: dict[str, list[float]] = {
-        k: [] for k in ("phase_applied", "phase_painted", "detect", "server_to_page",
-                        "progress_applied")  # fmt: skip
+        k: []
+        for k in ("phase_applied", "phase_painted", "detect", "server_to_page", "progress_applied")
     }
     n_phase = n_progress = 0
     for entry in applied:
@@ -192,9 +203,12 @@ def measure(cfg: PromptBenchConfig) -> dict[str, Any]:
     ack = server_stats.get("ack_latency_ms") or {}
     stats = {k: _stats(v) for k, v in lat.items()}
     stats["phase_ack"] = {
-        "n": ack.get("n", 0), "p50": ack.get("p50"), "p90": None, "p99": ack.get("p99"),
+        "n": ack.get("n", 0),
+        "p50": ack.get("p50"),
+        "p90": None,
+        "p99": ack.get("p99"),
         "max": ack.get("max"),
-    }  # fmt: skip
+    }
     return {
         "trials": done,
         "time_scale": cfg.time_scale,

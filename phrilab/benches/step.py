@@ -31,12 +31,21 @@ class StepBenchConfig:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     d = StepBenchConfig()
-    parser.add_argument("--steps", type=int, default=d.steps,
-                        help=f"timed calls per case ({d.steps})")
-    parser.add_argument("--warmup", type=int, default=d.warmup,
-                        help=f"untimed calls before timing each case ({d.warmup})")
-    parser.add_argument("--budget-s", type=float, default=d.budget_s,
-                        help=f"time limit per case, s; at least 50 calls ({d.budget_s:g})")
+    parser.add_argument(
+        "--steps", type=int, default=d.steps, help=f"timed calls per case ({d.steps})"
+    )
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=d.warmup,
+        help=f"untimed calls before timing each case ({d.warmup})",
+    )
+    parser.add_argument(
+        "--budget-s",
+        type=float,
+        default=d.budget_s,
+        help=f"time limit per case, s; at least 50 calls ({d.budget_s:g})",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -87,23 +96,35 @@ def _cases(batch: int, rate: float, cfg: StepBenchConfig) -> list[tuple[str, lis
     foac = FractionalOrderAdmittance(batch, rate)
     alphas = 0.85 + 0.15 * (0.5 + 0.5 * np.sin(np.arange(4096) / 50.0))  # new alpha each step
     ramp = np.repeat(alphas[:, None], batch, axis=1)
-    out.append(("foac alpha changing",
-                _time(lambda k: foac.step(force(k), m, b, ramp[k % 4096]), cfg)))
+    out.append(
+        ("foac alpha changing", _time(lambda k: foac.step(force(k), m, b, ramp[k % 4096]), cfg))
+    )
 
     lib = library()
-    conds = [lib["C3"]] * batch if batch == 1 else [lib[n] for n in ("C1", "C2", "C3")
-                                                     for _ in range(batch // 3)]
+    conds = (
+        [lib["C3"]] * batch
+        if batch == 1
+        else [lib[n] for n in ("C1", "C2", "C3") for _ in range(batch // 3)]
+    )
     conds += [lib["C3"]] * (batch - len(conds))
     loop = ControlLoop(LoopConfig(rate_hz=rate), conds, OracleSource(batch))
     loop.start_trials(np.arange(batch), np.full(batch, 0.1), np.full(batch, 0.3), homed=True)
     # truth: Idle 1 s, Driving 2 s, Contact 2 s, over and over (labels and ramps move)
     period = int(5 * rate)
     code = np.zeros(period, dtype=np.int8)
-    code[int(rate):] = 1
-    code[int(3 * rate):] = 2
-    obs = [Observation(t_s=np.zeros(batch), x_m=np.full(batch, 0.1), v_mps=np.zeros(batch),
-                       f_int_n=force(k), f_h_n=force(k), truth=np.full(batch, code[k]))
-           for k in range(period)]
+    code[int(rate) :] = 1
+    code[int(3 * rate) :] = 2
+    obs = [
+        Observation(
+            t_s=np.zeros(batch),
+            x_m=np.full(batch, 0.1),
+            v_mps=np.zeros(batch),
+            f_int_n=force(k),
+            f_h_n=force(k),
+            truth=np.full(batch, code[k]),
+        )
+        for k in range(period)
+    ]
     out.append(("loop", _time(lambda k: loop.step(obs[k % period]), cfg)))
     if rate != 500.0:
         return out
@@ -122,8 +143,9 @@ def _cases(batch: int, rate: float, cfg: StepBenchConfig) -> list[tuple[str, lis
     safety = Safety(batch, rate)
     xs, vs, zeros = np.full(batch, 0.1), np.zeros(batch), np.zeros(batch)
     v_adm = f * 1e-3
-    out.append(("safety", _time(
-        lambda k: safety.step(v_adm[k % 4096], xs, vs, force(k), zeros), cfg)))
+    out.append(
+        ("safety", _time(lambda k: safety.step(v_adm[k % 4096], xs, vs, force(k), zeros), cfg))
+    )
     return out
 
 
@@ -144,15 +166,18 @@ def _scalar_cases(rate: float, cfg: StepBenchConfig) -> list[tuple[str, list[int
     f = [float(v) for v in rng.normal(0.0, 10.0, 4096)]
     out: list[tuple[str, list[int]]] = []
     foac = FractionalOrderAdmittance(1, rate, xp=SCALAR)
-    out.append(("foac (scalar)", _time(lambda k: foac.step(f[k % 4096], 50.0, 300.0, 0.85),
-                                       cfg)))  # fmt: skip
+    out.append(("foac (scalar)", _time(lambda k: foac.step(f[k % 4096], 50.0, 300.0, 0.85), cfg)))
     lib = library()
     loop = ControlLoop(LoopConfig(rate_hz=rate), [lib["C3"]], OracleSource(1), scalar=True)
     loop.start_trials(np.arange(1), np.full(1, 0.1), np.full(1, 0.3), homed=True)
     period = int(5 * rate)
     code = [0] * int(rate) + [1] * int(2 * rate) + [2] * (period - int(3 * rate))
-    obs = [Observation(t_s=0.0, x_m=0.1, v_mps=0.0, f_int_n=f[k % 4096], f_h_n=f[k % 4096],
-                       truth=code[k]) for k in range(period)]  # fmt: skip
+    obs = [
+        Observation(
+            t_s=0.0, x_m=0.1, v_mps=0.0, f_int_n=f[k % 4096], f_h_n=f[k % 4096], truth=code[k]
+        )
+        for k in range(period)
+    ]
     out.append(("loop (scalar)", _time(lambda k: loop.step(obs[k % period]), cfg)))
     if rate != 500.0:
         return out
@@ -164,8 +189,12 @@ def _scalar_cases(rate: float, cfg: StepBenchConfig) -> list[tuple[str, list[int
     policy = AdaptationPolicy([lib["C3"]], rate, xp=SCALAR)
     out.append(("adaptation (scalar)", _time(lambda k: policy.step(labels[k % 4096], 0.0), cfg)))
     safety = Safety(1, rate, xp=SCALAR)
-    out.append(("safety (scalar)", _time(
-        lambda k: safety.step(f[k % 4096] * 1e-3, 0.1, 0.0, f[k % 4096], 0.0), cfg)))
+    out.append(
+        (
+            "safety (scalar)",
+            _time(lambda k: safety.step(f[k % 4096] * 1e-3, 0.1, 0.0, f[k % 4096], 0.0), cfg),
+        )
+    )
     return out
 
 
@@ -184,14 +213,25 @@ def measure(cfg: StepBenchConfig) -> dict[str, Any]:
             for name, ns in cases_here:
                 us = np.array(ns) / 1e3
                 p50, p99 = np.percentile(us, [50, 99])
-                cases.append({
-                    "name": name, "batch": batch, "rate_hz": rate, "calls": len(ns),
-                    "p50_us": round(float(p50), 3), "p99_us": round(float(p99), 3),
-                    "p50_us_per_row": round(float(p50) / batch, 6),
-                })
-    return {"cases": cases, "steps": cfg.steps, "warmup": cfg.warmup,
-            "python": platform.python_version(), "numpy": np.__version__,
-            "machine": platform.machine()}
+                cases.append(
+                    {
+                        "name": name,
+                        "batch": batch,
+                        "rate_hz": rate,
+                        "calls": len(ns),
+                        "p50_us": round(float(p50), 3),
+                        "p99_us": round(float(p99), 3),
+                        "p50_us_per_row": round(float(p50) / batch, 6),
+                    }
+                )
+    return {
+        "cases": cases,
+        "steps": cfg.steps,
+        "warmup": cfg.warmup,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "machine": platform.machine(),
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -204,10 +244,14 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"time per step, us (perf_counter_ns around each call; up to {cfg.steps} calls "
-          f"after {cfg.warmup} untimed)")
+    print(
+        f"time per step, us (perf_counter_ns around each call; up to {cfg.steps} calls "
+        f"after {cfg.warmup} untimed)"
+    )
     print(f"{'case':22}{'B':>5}{'rate':>7}{'p50':>10}{'p99':>10}{'p50/row':>10}")
     for c in result["cases"]:
-        print(f"{c['name']:22}{c['batch']:5d}{c['rate_hz']:7g}{c['p50_us']:10.2f}"
-              f"{c['p99_us']:10.2f}{c['p50_us_per_row']:10.3f}")
+        print(
+            f"{c['name']:22}{c['batch']:5d}{c['rate_hz']:7g}{c['p50_us']:10.2f}"
+            f"{c['p99_us']:10.2f}{c['p50_us_per_row']:10.3f}"
+        )
     return 0

@@ -136,8 +136,11 @@ def _percentiles(x: Any, digits: int) -> dict[str, float]:
     import numpy as np
 
     p50, p99 = np.percentile(x, [50, 99])
-    return {"p50": round(float(p50), digits), "p99": round(float(p99), digits),
-            "max": round(float(np.max(x)), digits)}  # fmt: skip
+    return {
+        "p50": round(float(p50), digits),
+        "p99": round(float(p99), digits),
+        "max": round(float(np.max(x)), digits),
+    }
 
 
 def _tight_write_cost_us(name: str, n: int) -> float:

@@ -17,12 +17,17 @@ from controller.conditions import PARAMETERS, Condition, library, load_condition
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--list", action="store_true",
-                        help="list the shipped library (the default)")
-    parser.add_argument("--check", metavar="FILE",
-                        help="validate a JSON or TOML condition file and print its conditions")
-    parser.add_argument("--json", action="store_true",
-                        help="print the canonical snapshots as one JSON object")
+    parser.add_argument(
+        "--list", action="store_true", help="list the shipped library (the default)"
+    )
+    parser.add_argument(
+        "--check",
+        metavar="FILE",
+        help="validate a JSON or TOML condition file and print its conditions",
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="print the canonical snapshots as one JSON object"
+    )
 
 
 def _values(c: Condition, parameter: str) -> str:
@@ -38,13 +43,25 @@ def _table(conditions: dict[str, Condition]) -> list[str]:
     rows = []
     for c in conditions.values():
         ramped = c.schedule == "subtask"
-        rows.append([c.name, c.controller, c.schedule, *(_values(c, p) for p in PARAMETERS),
-                     f"{1000 * c.t_w_s:g} ms" if ramped else "-", c.ramp if ramped else "-"])
+        rows.append(
+            [
+                c.name,
+                c.controller,
+                c.schedule,
+                *(_values(c, p) for p in PARAMETERS),
+                f"{1000 * c.t_w_s:g} ms" if ramped else "-",
+                c.ramp if ramped else "-",
+            ]
+        )
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-    lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip()
-             for r in [header, *rows]]
-    lines.append("m in kg s^(alpha-1), b in N s/m; subtask tables idle/driving/contact, "
-                 "distance schedules start -> contact")
+    lines = [
+        "  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip()
+        for r in [header, *rows]
+    ]
+    lines.append(
+        "m in kg s^(alpha-1), b in N s/m; subtask tables idle/driving/contact, "
+        "distance schedules start -> contact"
+    )
     descriptions = [f"{c.name}: {c.description}" for c in conditions.values() if c.description]
     return lines + ([""] + descriptions if descriptions else [])
 

@@ -1,9 +1,9 @@
 """`phrilab db`: database maintenance.
 
-    phrilab db upgrade                                   # the station's database, from settings
-    phrilab db upgrade --database-url postgresql://lab@db.example/phrilab
-    phrilab db current
-    phrilab db revision -m "add trial comments"          # developers: next migration file
+phrilab db upgrade                                   # the station's database, from settings
+phrilab db upgrade --database-url postgresql://lab@db.example/phrilab
+phrilab db current
+phrilab db revision -m "add trial comments"          # developers: next migration file
 """
 
 from __future__ import annotations
@@ -36,9 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from server.settings import get_settings
 
     if args.db_command == "revision":
-        path = migrate.new_revision(
-            args.message, args.database_url, autogenerate=not args.empty
-        )
+        path = migrate.new_revision(args.message, args.database_url, autogenerate=not args.empty)
         print(f"wrote {path}: read it, complete it, then run `phrilab db upgrade`")
         return 0
 

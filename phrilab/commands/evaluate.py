@@ -30,7 +30,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.errors import InputError  # noqa: PLC0415
+    from controller.errors import InputError
 
     source = args.source or ("mlp" if args.model else None)
     if source is None:
@@ -40,10 +40,10 @@ def run(args: argparse.Namespace) -> int:
     if source != "mlp" and args.model:
         raise InputError(f"--model is only used with --source mlp, not {source}")
 
-    from controller.mlp import load_model  # noqa: PLC0415
-    from controller.sources import RulesSource  # noqa: PLC0415
-    from server.datasets import load_trials  # noqa: PLC0415
-    from server.evaluation import (  # noqa: PLC0415
+    from controller.mlp import load_model
+    from controller.sources import RulesSource
+    from server.datasets import load_trials
+    from server.evaluation import (
         Labeller,
         evaluate,
         format_table,

@@ -20,8 +20,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.labels import onset_report  # noqa: PLC0415
-    from server.datasets import load_trials  # noqa: PLC0415
+    from controller.labels import onset_report
+    from server.datasets import load_trials
 
     trials = load_trials(args.data, whole_trial=True)
     report: dict[str, Any] = onset_report([(t.key, t.records) for t in trials])

@@ -21,18 +21,26 @@ from controller.errors import InputError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--m", type=float, default=50.0,
-                        help="admittance mass m, kg s^(alpha-1) (50)")
+    parser.add_argument(
+        "--m", type=float, default=50.0, help="admittance mass m, kg s^(alpha-1) (50)"
+    )
     parser.add_argument("--b", type=float, default=300.0, help="admittance damping b, N s/m (300)")
-    parser.add_argument("--alpha", type=float, default=0.85,
-                        help="fractional order alpha in (0, 1]; 1 is the IOAC (0.85)")
+    parser.add_argument(
+        "--alpha",
+        type=float,
+        default=0.85,
+        help="fractional order alpha in (0, 1]; 1 is the IOAC (0.85)",
+    )
     parser.add_argument("--rate", type=float, default=500.0, help="loop rate, 500 or 1000 Hz")
     parser.add_argument("--duration", type=float, default=2.0, help="simulated time, s (2)")
     parser.add_argument("--force", type=float, default=1.0, help="force step F, N (1)")
-    parser.add_argument("--memory", type=float, default=DEFAULT_MEMORY_S,
-                        help=f"FOAC memory, s ({DEFAULT_MEMORY_S:g})")
-    parser.add_argument("--rows", type=int, default=10,
-                        help="rows of the printed table (10)")
+    parser.add_argument(
+        "--memory",
+        type=float,
+        default=DEFAULT_MEMORY_S,
+        help=f"FOAC memory, s ({DEFAULT_MEMORY_S:g})",
+    )
+    parser.add_argument("--rows", type=int, default=10, help="rows of the printed table (10)")
     parser.add_argument("--json", action="store_true", help='print {"t": [...], "v": [...]}')
     parser.add_argument("--plot", metavar="FILE.png", help="draw v(t) to FILE.png")
 
@@ -64,16 +72,24 @@ def _plot(t: np.ndarray, v: np.ndarray, args: argparse.Namespace, path: str) -> 
 def run(args: argparse.Namespace) -> int:
     if args.rows < 1:
         raise InputError(f"--rows must be >= 1 (got {args.rows})")
-    t, v = step_response(args.m, args.b, args.alpha, args.rate, args.duration,
-                         force_n=args.force, memory_s=args.memory)
+    t, v = step_response(
+        args.m,
+        args.b,
+        args.alpha,
+        args.rate,
+        args.duration,
+        force_n=args.force,
+        memory_s=args.memory,
+    )
     if args.plot:
         _plot(t, v, args, args.plot)
     if args.json:
         print(json.dumps({"t": t.tolist(), "v": v.tolist()}))
         return 0
     kind = "IOAC" if args.alpha == 1.0 else f"FOAC (alpha {args.alpha:g}, memory {args.memory:g} s)"
-    print(f"{kind}, m = {args.m:g}, b = {args.b:g} N s/m, {args.force:g} N step at "
-          f"{args.rate:g} Hz")
+    print(
+        f"{kind}, m = {args.m:g}, b = {args.b:g} N s/m, {args.force:g} N step at {args.rate:g} Hz"
+    )
     steady = args.force / args.b
     print(f"{'t, s':>8}  {'v, m/s':>12}  {'v b/F':>7}")
     for i in np.unique(np.linspace(0, len(t) - 1, args.rows + 1).round().astype(int))[1:]:

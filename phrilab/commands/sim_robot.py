@@ -37,24 +37,38 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rpm", type=float, default=r.rpm, help="spindle speed")
     parser.add_argument("--participant", choices=("fast", "population"), default=r.participant)
     parser.add_argument("--seed", type=int, default=r.seed)
-    parser.add_argument("--surface", type=float, default=r.surface_m, metavar="M",
-                        help="workpiece surface position along X, m")  # fmt: skip
+    parser.add_argument(
+        "--surface",
+        type=float,
+        default=r.surface_m,
+        metavar="M",
+        help="workpiece surface position along X, m",
+    )
     parser.add_argument(
         "--netft",
         metavar="PORT_INT,PORT_H",
         help="also emulate the interaction and human Net F/T boxes on these UDP ports",
     )
     parser.add_argument(
-        "--watchdog", type=int, default=d.watchdog_cycles, metavar="CYCLES",
+        "--watchdog",
+        type=int,
+        default=d.watchdog_cycles,
+        metavar="CYCLES",
         help="cycles without a command before the robot faults and brakes",
-    )  # fmt: skip
-    parser.add_argument("--brake", type=float, default=d.brake_mps2, metavar="M/S2",
-                        help="deceleration of the robot's own stop")  # fmt: skip
+    )
     parser.add_argument(
-        "--realtime", action="store_true",
+        "--brake",
+        type=float,
+        default=d.brake_mps2,
+        metavar="M/S2",
+        help="deceleration of the robot's own stop",
+    )
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
         help="ask for SCHED_FIFO, locked memory and one CPU (the first; the controller takes "
         "the last)",
-    )  # fmt: skip
+    )
 
 
 def _netft_ports(text: str) -> tuple[int, int]:

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"output folder {out} exists and is not empty (never overwritten)")
     plan_study(spec)  # every input checked before any work
     check_labels(spec.labels, spec.rate_hz)
-    from tqdm import tqdm  # noqa: PLC0415
+    from tqdm import tqdm
 
     with tqdm(
         total=spec.participants * spec.reps * len(spec.conditions),

@@ -21,7 +21,7 @@ from controller.errors import InputError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from server.training import TrainConfig  # noqa: PLC0415
+    from server.training import TrainConfig
 
     d = TrainConfig()
     ds = d.dataset
@@ -113,11 +113,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def register(path: Path, name: str, database_url: str | None, activate: bool) -> dict[str, object]:
     """Store a model file in the trial database's registry; returns what was stored."""
-    from server.db import make_engine, make_sessionmaker  # noqa: PLC0415
-    from server.migrate import upgrade  # noqa: PLC0415
-    from server.registry import activate as activate_model  # noqa: PLC0415
-    from server.registry import register_model  # noqa: PLC0415
-    from server.settings import get_settings  # noqa: PLC0415
+    from server.db import make_engine, make_sessionmaker
+    from server.migrate import upgrade
+    from server.registry import activate as activate_model
+    from server.registry import register_model
+    from server.settings import get_settings
 
     url = database_url or get_settings().database_url
     upgrade(url)
@@ -133,8 +133,8 @@ def register(path: Path, name: str, database_url: str | None, activate: bool) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    from server.datasets import DatasetConfig, build_dataset, load_trials  # noqa: PLC0415
-    from server.training import (  # noqa: PLC0415
+    from server.datasets import DatasetConfig, build_dataset, load_trials
+    from server.training import (
         AugmentConfig,
         Progress,
         TrainConfig,
@@ -151,13 +151,14 @@ def run(args: argparse.Namespace) -> int:
     if args.paper:  # the paper's values where the user kept our defaults
         base, paper = TrainConfig(), paper_config()
         pairs: list[tuple[str, object, object]] = [
-                 ("stride", base.dataset.stride, paper.dataset.stride),
-                 ("transform", base.dataset.transform, paper.dataset.transform),
-                 ("v_gain", base.augment.v_gain, paper.augment.v_gain),
-                 ("f_gain", base.augment.f_gain, paper.augment.f_gain),
-                 ("flip", base.augment.flip, paper.augment.flip),
-                 ("f_offset", base.augment.f_offset_n, paper.augment.f_offset_n),
-                 ("patience", base.patience, paper.patience)]  # fmt: skip
+            ("stride", base.dataset.stride, paper.dataset.stride),
+            ("transform", base.dataset.transform, paper.dataset.transform),
+            ("v_gain", base.augment.v_gain, paper.augment.v_gain),
+            ("f_gain", base.augment.f_gain, paper.augment.f_gain),
+            ("flip", base.augment.flip, paper.augment.flip),
+            ("f_offset", base.augment.f_offset_n, paper.augment.f_offset_n),
+            ("patience", base.patience, paper.patience),
+        ]
         for name, ours, theirs in pairs:
             given = getattr(args, name)
             if (tuple(given) if isinstance(given, list | tuple) else given) == ours:
@@ -192,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
         augment=augment,
     )
     data = build_dataset(load_trials(args.data, whole_trial=args.whole_trial), dataset)
-    from tqdm import tqdm  # noqa: PLC0415
+    from tqdm import tqdm
 
     batches = -(-len(data.train) // config.batch_size)
     with tqdm(

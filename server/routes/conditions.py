@@ -1,8 +1,8 @@
 """/api/conditions: the shipped condition library, and validation of inline conditions.
 
-    GET  /api/conditions                 -> ConditionsPublic (canonical snapshots)
-    GET  /api/conditions/{name}          -> one snapshot
-    POST /api/conditions/validate  {...} -> the canonical snapshot, or 422 naming the field
+GET  /api/conditions                 -> ConditionsPublic (canonical snapshots)
+GET  /api/conditions/{name}          -> one snapshot
+POST /api/conditions/validate  {...} -> the canonical snapshot, or 422 naming the field
 """
 
 from __future__ import annotations

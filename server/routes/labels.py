@@ -297,4 +297,3 @@ def read_metrics(trial_id: int, db: SessionDep) -> TrialMetricsPublic:
         label_ids={k.value: v.id for k, v in best.items()},
         n_samples=end,
     )
-

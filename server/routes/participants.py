@@ -1,10 +1,10 @@
 """/api/participants: pseudonymous participants (codes, never names). Operator token only.
 
-    GET    /api/participants?offset=0&limit=100&code=P0   -> ParticipantsPublic
-    POST   /api/participants        ParticipantCreate     -> 201 ParticipantPublic (409: code taken)
-    GET    /api/participants/{id}                         -> ParticipantPublic
-    PATCH  /api/participants/{id}   ParticipantUpdate     -> ParticipantPublic
-    DELETE /api/participants/{id}                         -> 204 (409 while sessions refer to it)
+GET    /api/participants?offset=0&limit=100&code=P0   -> ParticipantsPublic
+POST   /api/participants        ParticipantCreate     -> 201 ParticipantPublic (409: code taken)
+GET    /api/participants/{id}                         -> ParticipantPublic
+PATCH  /api/participants/{id}   ParticipantUpdate     -> ParticipantPublic
+DELETE /api/participants/{id}                         -> 204 (409 while sessions refer to it)
 """
 
 from __future__ import annotations
@@ -54,9 +54,7 @@ def list_participants(
         query = query.where(Participant.code.startswith(code, autoescape=True))
     count = db.scalar(select(func.count()).select_from(query.subquery())) or 0
     rows = db.scalars(query.order_by(Participant.code).offset(offset).limit(limit))
-    return ParticipantsPublic(
-        data=[ParticipantPublic.model_validate(p) for p in rows], count=count
-    )
+    return ParticipantsPublic(data=[ParticipantPublic.model_validate(p) for p in rows], count=count)
 
 
 @router.post("", response_model=ParticipantPublic, status_code=201)

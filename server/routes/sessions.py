@@ -1,15 +1,15 @@
 """/api/sessions: one participant's run through a protocol.
 
-    GET   /api/sessions?status=&participant_id=&protocol_id=   -> SessionsPublic
-    POST  /api/sessions            SessionCreate  -> 201 SessionDetail (order, pending trials)
-    GET   /api/sessions/active                    -> SessionDetail of this station's running or
-                                                     paused session (404 if none)
-    GET   /api/sessions/{id}                      -> SessionDetail (with its trials)
-    PATCH /api/sessions/{id}       SessionUpdate  -> SessionDetail (notes)
-    POST  /api/sessions/{id}/start | pause | resume | complete   -> SessionDetail
-    POST  /api/sessions/{id}/abort SessionAbort   -> SessionDetail
-    GET   /api/sessions/{id}/trials               -> TrialsPublic
-    GET   /api/sessions/{id}/events?limit=        -> EventsPublic
+GET   /api/sessions?status=&participant_id=&protocol_id=   -> SessionsPublic
+POST  /api/sessions            SessionCreate  -> 201 SessionDetail (order, pending trials)
+GET   /api/sessions/active                    -> SessionDetail of this station's running or
+                                                 paused session (404 if none)
+GET   /api/sessions/{id}                      -> SessionDetail (with its trials)
+PATCH /api/sessions/{id}       SessionUpdate  -> SessionDetail (notes)
+POST  /api/sessions/{id}/start | pause | resume | complete   -> SessionDetail
+POST  /api/sessions/{id}/abort SessionAbort   -> SessionDetail
+GET   /api/sessions/{id}/trials               -> TrialsPublic
+GET   /api/sessions/{id}/events?limit=        -> EventsPublic
 """
 
 from __future__ import annotations

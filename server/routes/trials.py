@@ -118,9 +118,7 @@ def arm_trial(trial_id: int, manager: ManagerDep, body: TrialArm | None = None) 
 
 
 @router.post("/{trial_id}/abort", response_model=TrialPublic)
-def abort_trial(
-    trial_id: int, manager: ManagerDep, body: TrialAbort | None = None
-) -> TrialPublic:
+def abort_trial(trial_id: int, manager: ManagerDep, body: TrialAbort | None = None) -> TrialPublic:
     return manager.abort(trial_id, (body or TrialAbort()).reason)
 
 
