@@ -11,10 +11,10 @@ import json
 
 import numpy as np
 
-from controller.sim.calibration import contact_growth, plant_contact_loop
+from analysis.calibration import contact_growth, plant_contact_loop
+from analysis.stability import critical_damping
+from analysis.study import preset, simulate_study, summarize
 from controller.sim.material import PRESETS
-from controller.sim.study import preset, simulate_study, summarize
-from controller.stability import critical_damping
 from controller.wire import PHASE
 
 
@@ -45,7 +45,7 @@ def targets(seed: int) -> dict[str, object]:
             return [round(float(v), 3) for v in np.nanpercentile(vals, [5, 50, 95])]
 
         conds = tuple(sorted({r[0] for r in rows} - {"T1"}))
-        out[name] = {
+        row: dict[str, object] = {
             "trials": len(rows),
             "trial_s_p5_p50_p95": q(1),
             "driving_peak_speed_mps_p5_p50_p95": q(2, conds),
@@ -54,7 +54,8 @@ def targets(seed: int) -> dict[str, object]:
             "summary": summarize(result)["conditions"],
         }
         if name == "paper-training":
-            out[name]["T1_peak_speed_mps_p5_p50_p95"] = q(2, ("T1",))
+            row["T1_peak_speed_mps_p5_p50_p95"] = q(2, ("T1",))
+        out[name] = row
     return out
 
 

@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         server = None
         if args.start_postgres:
             sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-            from pg import PostgresServer  # type: ignore[import-not-found]
+            from pg import PostgresServer
 
             server = PostgresServer.start()
             pg_urls.append(lambda: server.create_database("bench"))

@@ -3,7 +3,7 @@
 The network (paper Sec. 2.5): the last `window` samples of (v, F_int, F_h), oldest first and
 flattened time-major (the (60, 3) window of `SignalWindow.view()` -> 180 inputs), normalised per
 feature with the training statistics, then 5 hidden layers of 75 ReLU units and a softmax over
-(Idle, Driving, Contact). Trained with torch (`server.training`), run here with numpy only.
+(Idle, Driving, Contact). Trained with torch (`analysis.training`), run here with numpy only.
 
 Model file (`.phm`), little-endian:
 

@@ -331,7 +331,7 @@ def _import(
                 "conditions": [c["name"] for c in study.conditions],
                 "repetitions": study.reps,
                 "participant_code": participant.code,
-                "generator": "controller.sim.study.plan_study",
+                "generator": "analysis.study.plan_study",
                 "study": {"name": study.name, "fingerprint": study.fingerprint},
             },
             status=SessionStatus.COMPLETED,

@@ -11,8 +11,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from benchmarks import stop_process
 from controller.channel import ChannelClient
-from phrilab.benches import stop_process
 
 
 def wait_for(predicate: Callable[[], Any], timeout_s: float = 20.0, what: str = "it") -> Any:

@@ -15,7 +15,7 @@ _CACHE: dict[str, Path] = {}
 def tiny_study(root: Path) -> Path:
     """Folder of the tiny study (written under `root` the first time, reused after)."""
     if "tiny" not in _CACHE:
-        from controller.sim.study import preset, simulate_study, write_study
+        from analysis.study import preset, simulate_study, write_study
 
         spec = preset(
             "paper-testing", participants=2, reps=1, conditions=("C1", "C2"), profile="fast"

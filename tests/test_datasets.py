@@ -1,4 +1,4 @@
-"""Classifier datasets (server/datasets.py): windows, labels, the split, normalisation, bad input,
+"""Classifier datasets (analysis/datasets.py): windows, labels, the split, normalisation, bad input,
 trial files and the trial database."""
 
 from __future__ import annotations
@@ -9,10 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.errors import InputError
-from controller.subtask import CONTACT, DRIVING, IDLE
-from controller.wire import TrialPhase, empty_records
-from server.datasets import (
+from analysis.datasets import (
     DatasetConfig,
     LabelledTrial,
     build_dataset,
@@ -25,6 +22,9 @@ from server.datasets import (
     trial_windows,
     window_ends,
 )
+from controller.errors import InputError
+from controller.subtask import CONTACT, DRIVING, IDLE
+from controller.wire import TrialPhase, empty_records
 
 RATE = 500.0
 
@@ -160,7 +160,7 @@ def test_fingerprint_follows_content_not_order() -> None:
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from controller.sim.study import preset, simulate_study, write_study
+    from analysis.study import preset, simulate_study, write_study
 
     spec = preset("paper-testing", participants=2, reps=1, profile="fast", seed=3)
     out = tmp_path_factory.mktemp("study") / "s"

@@ -1,4 +1,4 @@
-"""Classifier evaluation (server/evaluation.py): metrics against hand-computed and independently
+"""Classifier evaluation (analysis/evaluation.py): metrics against hand-computed and independently
 computed values, delays, and the offline labels against what the loop itself recorded."""
 
 from __future__ import annotations
@@ -6,17 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.loop import LoopConfig
-from controller.mlp import MlpModel, MlpSource, encode_model, model_from_bytes
-from controller.sim.material import load_material
-from controller.sim.participant import FAST, draw_trial
-from controller.sim.plant import PlantConfig, Scene
-from controller.sim.runner import run_trials
-from controller.sources import RulesSource, SubtaskSource
-from controller.subtask import CONTACT, DRIVING, IDLE
-from controller.trial import TrialSettings
-from server.datasets import LabelledTrial, labelled_trial
-from server.evaluation import (
+from analysis.datasets import LabelledTrial, labelled_trial
+from analysis.evaluation import (
     classification_metrics,
     delay_stats,
     evaluate,
@@ -27,6 +18,15 @@ from server.evaluation import (
     source_labeller,
     transition_delays,
 )
+from controller.loop import LoopConfig
+from controller.mlp import MlpModel, MlpSource, encode_model, model_from_bytes
+from controller.sim.material import load_material
+from controller.sim.participant import FAST, draw_trial
+from controller.sim.plant import PlantConfig, Scene
+from controller.sim.runner import run_trials
+from controller.sources import RulesSource, SubtaskSource
+from controller.subtask import CONTACT, DRIVING, IDLE
+from controller.trial import TrialSettings
 
 RATE = 500.0
 

@@ -1,4 +1,4 @@
-"""Automatic onsets (controller/labels.py): the smoothing, synthetic onsets with known times,
+"""Automatic onsets (analysis/labels.py): the smoothing, synthetic onsets with known times,
 and the onset error on simulated trials against their ground truth."""
 
 from __future__ import annotations
@@ -6,8 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.errors import InputError
-from controller.labels import (
+from analysis.labels import (
     OnsetConfig,
     labels_from_onsets,
     moving_average,
@@ -15,6 +14,7 @@ from controller.labels import (
     onset_report,
     suggest_onsets,
 )
+from controller.errors import InputError
 from controller.subtask import CONTACT, DRIVING, IDLE, UNKNOWN
 
 RATE = 500.0
@@ -95,7 +95,7 @@ def test_labels_from_onsets() -> None:
 
 @pytest.fixture(scope="module")
 def trials() -> list[tuple[str, np.ndarray]]:
-    from controller.sim.study import preset, simulate_study
+    from analysis.study import preset, simulate_study
 
     spec = preset("paper-testing", participants=2, reps=1, profile="fast", seed=4)
     result = simulate_study(spec, jobs=1)

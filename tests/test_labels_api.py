@@ -18,7 +18,7 @@ from sqlalchemy import Engine, delete, func, select
 from sqlalchemy.orm import Session
 from study_fixtures import tiny_study
 
-from controller.metrics import signals_from_records, signals_metrics
+from analysis.metrics import signals_from_records, signals_metrics
 from controller.wire import TrialPhase
 from server.importer import import_study
 from server.models import Label, LabelSource, Subtask, Trial, TrialStatus

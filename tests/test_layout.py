@@ -1,16 +1,22 @@
-"""The controller package never imports the server package or torch (the real-time process
-runs on numpy alone): checked on the source and in a fresh interpreter running the
-controller's entry point."""
+"""The layout by role (docs/architecture.md, "Map"): the controller package is the real-time
+process and loads numpy alone, never scipy, matplotlib, torch, the server or the research
+package; the server never imports the command line. Checked on the source and, module by
+module, in a fresh interpreter (an import made inside a function counts too)."""
 
 from __future__ import annotations
 
 import ast
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
-FORBIDDEN = ("server", "torch")
+CONTROLLER_FORBIDDEN = ("scipy", "matplotlib", "torch", "server", "analysis", "pandas", "sklearn")
+SERVER_FORBIDDEN = ("phrilab", "benchmarks")
+"""The server is a library the command line starts; it never reaches back into the CLI."""
 
 
 def _imports(path: Path) -> set[str]:
@@ -23,35 +29,50 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-def test_no_controller_module_imports_the_server_or_torch() -> None:
-    files = sorted((ROOT / "controller").rglob("*.py"))
-    assert len(files) > 30
+def _modules(package: str) -> list[str]:
+    return [
+        ".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+        for p in sorted((ROOT / package).rglob("*.py"))
+    ]
+
+
+@pytest.mark.parametrize(
+    ("package", "forbidden"), [("controller", CONTROLLER_FORBIDDEN), ("server", SERVER_FORBIDDEN)]
+)
+def test_no_module_imports_what_its_role_forbids(package: str, forbidden: tuple[str, ...]) -> None:
+    files = sorted((ROOT / package).rglob("*.py"))
+    assert len(files) > 10
     bad = {
-        str(f.relative_to(ROOT)): sorted(_imports(f) & set(FORBIDDEN))
+        str(f.relative_to(ROOT)): sorted(_imports(f) & set(forbidden))
         for f in files
-        if _imports(f) & set(FORBIDDEN)
+        if _imports(f) & set(forbidden)
     }
     assert bad == {}
 
 
-def test_the_controller_entry_point_loads_neither() -> None:
-    """Every controller module, the CLI and its `controller` and `sim-robot` commands,
-    imported in a fresh interpreter: neither server nor torch ends up loaded."""
-    modules = [
-        ".".join(p.relative_to(ROOT).with_suffix("").parts)
-        for p in sorted((ROOT / "controller").rglob("*.py"))
-        if p.name != "__init__.py"
-    ]
+def test_every_controller_module_loads_numpy_alone() -> None:
+    """Each controller module (and the CLI's `controller` and `sim-robot` verbs) imported on
+    its own in a fresh interpreter: none of the forbidden packages ends up in sys.modules."""
+    modules = [*_modules("controller"), "phrilab.commands.controller", "phrilab.commands.sim_robot"]
     code = (
-        "import importlib, sys\n"
-        f"for m in {modules!r}: importlib.import_module(m)\n"
-        "import phrilab.cli, phrilab.commands.controller, phrilab.commands.sim_robot\n"
-        f"bad = sorted({{m.split('.')[0] for m in sys.modules}} & {set(FORBIDDEN)!r})\n"
-        "assert not bad, bad\n"
-        "print(len(sys.modules))\n"
+        "import importlib, json, subprocess, sys\n"
+        f"forbidden = {set(CONTROLLER_FORBIDDEN)!r}\n"
+        "out = {}\n"
+        f"for m in {modules!r}:\n"
+        "    r = subprocess.run([sys.executable, '-c', 'import importlib, sys, json; '\n"
+        "        f'importlib.import_module({m!r}); '\n"
+        "        'print(json.dumps(sorted({k.split(\".\")[0] for k in sys.modules})))'],\n"
+        "        capture_output=True, text=True)\n"
+        "    if r.returncode:\n"
+        "        out[m] = r.stderr.strip().splitlines()[-1:]\n"
+        "    else:\n"
+        "        bad = sorted(set(json.loads(r.stdout)) & forbidden)\n"
+        "        if bad: out[m] = bad\n"
+        "print(json.dumps(out))\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    run = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600
     )
-    assert out.returncode == 0, out.stderr
-    assert int(out.stdout) > 50
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout) == {}
+    assert len(modules) > 30

@@ -16,9 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller import subtask
-from controller.errors import InputError
-from controller.metrics import (
+from analysis.metrics import (
     METRIC_KEYS,
     MetricsConfig,
     TrialMetrics,
@@ -26,6 +24,8 @@ from controller.metrics import (
     peak_oscillation,
     trial_metrics,
 )
+from controller import subtask
+from controller.errors import InputError
 from phrilab.cli import main
 
 KEYS = (

@@ -214,7 +214,7 @@ def test_model_files_are_never_overwritten(tmp_path: Path) -> None:
 @pytest.mark.parametrize("transform", ["standard", "asinh"])
 def test_numpy_matches_torch_on_ten_thousand_windows(transform: str) -> None:
     torch = pytest.importorskip("torch")
-    from server.training import torch_reference
+    from analysis.training import torch_reference
 
     scale = np.array([1e-3, 0.5, 0.5]) if transform == "asinh" else None
     mean, std = (

@@ -12,12 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.errors import InputError
-from controller.metrics import file_metrics, signals_from_records, signals_metrics
-from controller.sim.calibration import contact_growth, plant_contact_loop
-from controller.sim.material import PRESETS, load_material
-from controller.sim.participant import draw_participant
-from controller.sim.study import (
+from analysis.calibration import contact_growth, plant_contact_loop
+from analysis.metrics import file_metrics, signals_from_records, signals_metrics
+from analysis.stability import critical_damping
+from analysis.study import (
     plan_study,
     preset,
     simulate_planned,
@@ -25,7 +23,9 @@ from controller.sim.study import (
     summarize,
     write_study,
 )
-from controller.stability import critical_damping
+from controller.errors import InputError
+from controller.sim.material import PRESETS, load_material
+from controller.sim.participant import draw_participant
 from controller.trialfile import read_trial
 from controller.wire import PHASE
 

@@ -1,4 +1,4 @@
-"""Contact-phase stability (controller/stability.py) against independent oracles.
+"""Contact-phase stability (analysis/stability.py) against independent oracles.
 
 Oracles: Routh-Hurwitz (alpha = 1, no delay), polynomial roots after s = z^q (rational alpha,
 no delay), and a time-domain simulation of the linear closed loop written here (delay line,
@@ -14,8 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.errors import InputError
-from controller.stability import (
+from analysis.stability import (
     ContactLoop,
     characteristic,
     count_unstable_roots,
@@ -23,6 +22,7 @@ from controller.stability import (
     is_stable,
     stability_map,
 )
+from controller.errors import InputError
 from phrilab.cli import main
 
 DEFAULT = ContactLoop(

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from controller.errors import InputError
-from controller.statistics import (
+from analysis.statistics import (
     compare_conditions,
     compare_table,
     mean_ci,
@@ -21,6 +20,7 @@ from controller.statistics import (
     rm_anova,
     table_from_dict,
 )
+from controller.errors import InputError
 
 # Field, "Discovering Statistics Using SPSS" (3rd ed., 2009), Sec. 13: 8 celebrities x 4
 # bushtucker foods (stick insect, kangaroo testicle, fish eye, witchetty grub), time to retch, s.

@@ -1,4 +1,4 @@
-"""Training (server/training.py) and the train/evaluate/label verbs on a tiny synthetic study:
+"""Training (analysis/training.py) and the train/evaluate/label verbs on a tiny synthetic study:
 determinism, the Keras L2 definition, the saved model, bad input."""
 
 from __future__ import annotations
@@ -9,13 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.errors import InputError
-from controller.mlp import load_model
-from controller.subtask import CONTACT, DRIVING, IDLE
-from controller.trialfile import write_trial
-from controller.wire import TrialPhase, empty_records
-from server.datasets import DatasetConfig, LabelledTrial, build_dataset, labelled_trial
-from server.training import (
+from analysis.datasets import DatasetConfig, LabelledTrial, build_dataset, labelled_trial
+from analysis.training import (
     AugmentConfig,
     TrainConfig,
     build_network,
@@ -24,6 +19,11 @@ from server.training import (
     save_model,
     train,
 )
+from controller.errors import InputError
+from controller.mlp import load_model
+from controller.subtask import CONTACT, DRIVING, IDLE
+from controller.trialfile import write_trial
+from controller.wire import TrialPhase, empty_records
 
 torch = pytest.importorskip("torch")
 RATE = 500.0

@@ -1,1 +1,2 @@
-"""The simulated robot, participant and workpiece, and whole simulated studies."""
+"""The simulated robot, participant and workpiece (the plant), in-process and as a UDP peer.
+Whole simulated studies and their calibration are offline research: `analysis.study`."""

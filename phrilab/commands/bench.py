@@ -1,4 +1,4 @@
-"""`phrilab bench NAME`: speed measurements, one module per benchmark in `phrilab.benches`.
+"""`phrilab bench NAME`: speed measurements, one module per benchmark in `benchmarks`.
 
     phrilab bench step --json
     phrilab bench loop --rate 1000 --seconds 60 --json
@@ -12,7 +12,7 @@ import argparse
 import importlib
 from types import ModuleType
 
-# name -> one-line help; the module is phrilab.benches.<name>.
+# name -> one-line help; the module is benchmarks.<name>.
 BENCHES: dict[str, str] = {
     "step": "time per controller step (IOAC, FOAC, the whole chain)",
     "loop": "the real-time loop against the sim plant while another process reads the stream",
@@ -32,14 +32,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         try:
             _module(name).configure(p)
         except ModuleNotFoundError as exc:
-            if exc.name != f"phrilab.benches.{name}":
+            if exc.name != f"benchmarks.{name}":
                 raise
     sub.add_parser("all", help="run every benchmark with its defaults")
 
 
 def _module(name: str) -> ModuleType:
     # Bench modules import their heavy dependencies inside run(), so importing all is cheap.
-    return importlib.import_module(f"phrilab.benches.{name}")
+    return importlib.import_module(f"benchmarks.{name}")
 
 
 def run(args: argparse.Namespace) -> int:

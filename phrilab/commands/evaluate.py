@@ -6,7 +6,7 @@
 
 Sources: `mlp` (the model file, run offline exactly as the loop runs it; the default when
 --model is given), `rules` (the threshold baseline), `recorded` (the raw labels the loop
-recorded). Metrics and which samples count: docs/classifier.md, server/evaluation.py.
+recorded). Metrics and which samples count: docs/classifier.md, analysis/evaluation.py.
 """
 
 from __future__ import annotations
@@ -40,10 +40,8 @@ def run(args: argparse.Namespace) -> int:
     if source != "mlp" and args.model:
         raise InputError(f"--model is only used with --source mlp, not {source}")
 
-    from controller.mlp import load_model
-    from controller.sources import RulesSource
-    from server.datasets import load_trials
-    from server.evaluation import (
+    from analysis.datasets import load_trials
+    from analysis.evaluation import (
         Labeller,
         evaluate,
         format_table,
@@ -51,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
         recorded_labeller,
         source_labeller,
     )
+    from controller.mlp import load_model
+    from controller.sources import RulesSource
 
     labeller: Labeller
     if source == "mlp":

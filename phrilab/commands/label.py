@@ -4,7 +4,7 @@
     phrilab label --data sqlite:///phrilab.db --json
 
 Where the trials have ground truth (simulated), the onset errors (suggestion - truth) are
-reported too. The detectors and their thresholds: controller/labels.py, docs/classifier.md.
+reported too. The detectors and their thresholds: analysis/labels.py, docs/classifier.md.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.labels import onset_report
-    from server.datasets import load_trials
+    from analysis.datasets import load_trials
+    from analysis.labels import onset_report
 
     trials = load_trials(args.data, whole_trial=True)
     report: dict[str, Any] = onset_report([(t.key, t.records) for t in trials])

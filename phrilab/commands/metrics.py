@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from controller.metrics import METRIC_UNITS, PAPER, MetricsConfig, file_metrics
+from analysis.metrics import METRIC_UNITS, PAPER, MetricsConfig, file_metrics
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

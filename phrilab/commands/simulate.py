@@ -13,8 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from controller.errors import InputError
-from controller.sim.study import (
+from analysis.study import (
     PRESETS,
     SUMMARY_KEYS,
     check_labels,
@@ -24,6 +23,7 @@ from controller.sim.study import (
     summarize,
     write_study,
 )
+from controller.errors import InputError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

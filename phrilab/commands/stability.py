@@ -16,13 +16,13 @@ import json
 
 import numpy as np
 
-from controller.errors import InputError
-from controller.stability import (
+from analysis.stability import (
     ContactLoop,
     CriticalDamping,
     critical_damping,
     plot_stability_map,
 )
+from controller.errors import InputError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -113,8 +113,8 @@ def run(args: argparse.Namespace) -> int:
     e = _numbers("--env", args.env, 2)
     b_range = _numbers("--b-range", args.b_range, 2)
     if args.plant:
+        from analysis.calibration import plant_contact_loop
         from controller.admittance import check_rate
-        from controller.sim.calibration import plant_contact_loop
         from controller.sim.material import load_material
 
         loop = plant_contact_loop(

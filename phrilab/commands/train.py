@@ -21,7 +21,7 @@ from controller.errors import InputError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from server.training import TrainConfig
+    from analysis.training import TrainConfig
 
     d = TrainConfig()
     ds = d.dataset
@@ -133,8 +133,8 @@ def register(path: Path, name: str, database_url: str | None, activate: bool) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    from server.datasets import DatasetConfig, build_dataset, load_trials
-    from server.training import (
+    from analysis.datasets import DatasetConfig, build_dataset, load_trials
+    from analysis.training import (
         AugmentConfig,
         Progress,
         TrainConfig,

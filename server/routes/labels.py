@@ -11,7 +11,7 @@
 Several sources label the same subtask; the one that counts is `server.models.best_labels`
 (manual, then truth, then auto; the newest within a source). The metrics use those onsets:
 Driving = Driving onset .. Contact onset, Contact = Contact onset .. target reached (the first
-record whose phase is TARGET or later, where RETRACT appeared), as `controller.metrics`.
+record whose phase is TARGET or later, where RETRACT appeared), as `analysis.metrics`.
 
 Bad input is a 4xx naming the problem: 404 unknown trial or label, 409 a trial without
 samples or a label that may not be deleted, 422 an onset outside the trial or out of order.
@@ -26,10 +26,10 @@ from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 from sqlalchemy import delete, select
 
+from analysis.labels import suggest_onsets
+from analysis.metrics import METRIC_UNITS, trial_metrics
 from controller import __version__
 from controller.errors import InputError
-from controller.labels import suggest_onsets
-from controller.metrics import METRIC_UNITS, trial_metrics
 from controller.subtask import CONTACT, DRIVING, IDLE
 from controller.wire import TrialPhase
 from server.deps import SessionDep
@@ -43,7 +43,7 @@ router = APIRouter(prefix="/trials", tags=["labels"])
 ONSET_TOLERANCE_S = 1e-6
 """A record counts as at or after an onset if its t_s is no more than this before it (the
 importer's tolerance: float sums make 0.548 come out as 0.5480000000000004)."""
-AUTO_AUTHOR = f"phrilab {__version__} controller.labels.suggest_onsets"
+AUTO_AUTHOR = f"phrilab {__version__} analysis.labels.suggest_onsets"
 MANUAL_AUTHOR = "operator"
 
 
@@ -86,7 +86,7 @@ class AutoLabels(BaseModel):
 class TrialMetricsPublic(BaseModel):
     trial_id: int
     metrics: dict[str, float]
-    """`controller.metrics.TrialMetrics.to_dict()`: keys carry their units."""
+    """`analysis.metrics.TrialMetrics.to_dict()`: keys carry their units."""
     units: dict[str, str]
     onsets: dict[str, float]
     """`driving`, `contact` (the best labels) and `target` (RETRACT appeared), s."""

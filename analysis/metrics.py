@@ -15,7 +15,7 @@ Over one trial with samples t (s), v (m/s), F_h (N), F_int (N) and subtask label
   steady sinusoid of amplitude A reads A; the peak within the band and its frequency.
   See docs/metrics.md for every choice and the accuracy measured.
 
-    from controller.metrics import trial_metrics
+    from analysis.metrics import trial_metrics
     m = trial_metrics(t_s, v_mps, f_h_n, f_int_n, label)   # label: controller.subtask codes
     m.to_dict()
 

@@ -93,8 +93,8 @@ def _case(client: Any, tmp: Path, name: str, args: argparse.Namespace, arm: Any)
 
     import numpy as np
 
+    from benchmarks.loop import _reader
     from controller.stream import stream_name
-    from phrilab.benches.loop import _reader
 
     out = tmp / f"{name}.npz"
     reader = multiprocessing.get_context("spawn").Process(
@@ -132,10 +132,10 @@ def _case(client: Any, tmp: Path, name: str, args: argparse.Namespace, arm: Any)
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
+    from benchmarks import stop_process
+    from benchmarks.loop import _wait_for, random_model, start_controller
     from controller.conditions import library
     from controller.errors import InputError
-    from phrilab.benches import stop_process
-    from phrilab.benches.loop import _wait_for, random_model, start_controller
     from phrilab.browser import chromium_path, launch
     from server.liveview import PLOTS, LiveView
 

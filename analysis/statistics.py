@@ -2,7 +2,7 @@
 population mean with a t-distribution confidence interval, and a one-way repeated-measures ANOVA
 across conditions (with Greenhouse-Geisser and Huynh-Feldt epsilons on offer).
 
-    from controller.statistics import compare_conditions
+    from analysis.statistics import compare_conditions
     c = compare_conditions(values, participants, conditions)   # one entry per trial
     c.summary["C1"].mean, c.summary["C1"].ci_low, c.anova.f, c.anova.p
 

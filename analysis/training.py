@@ -2,7 +2,7 @@
 
     phrilab train --data studies/training --out model.phm --seed 1
 
-    from server.training import TrainConfig, train, save_model
+    from analysis.training import TrainConfig, train, save_model
     trained = train("studies/training", TrainConfig(seed=1), progress=print)
     save_model(trained, "model.phm")      # or trained.to_bytes() for the model registry
 
@@ -32,11 +32,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from analysis.datasets import Dataset, DatasetConfig, LabelledTrial, build_dataset, load_trials
 from controller import __version__
 from controller.errors import InputError
 from controller.mlp import MlpModel, encode_model, model_from_bytes, write_model
 from controller.subtask import CONTACT, N_CLASSES
-from server.datasets import Dataset, DatasetConfig, LabelledTrial, build_dataset, load_trials
 
 if TYPE_CHECKING:
     import torch
@@ -332,7 +332,7 @@ def fit(data: Dataset, config: TrainConfig, progress: ProgressFn | None = None) 
     """Train on a built dataset (see `train` for loading one)."""
     import torch
 
-    from server.evaluation import classification_metrics
+    from analysis.evaluation import classification_metrics
 
     t0 = time.perf_counter()
     with _TorchState(config.threads):

@@ -316,7 +316,7 @@ def simulate_study(
 
 def analysis_metrics(records: np.ndarray, rate_hz: float) -> dict[str, float | None] | None:
     """The paper's metrics on the ground-truth segments (None if a segment is missing)."""
-    from controller.metrics import signals_from_records, signals_metrics
+    from analysis.metrics import signals_from_records, signals_metrics
 
     try:
         m = signals_metrics(signals_from_records(records))

@@ -109,8 +109,8 @@ def measure(cfg: PromptBenchConfig) -> dict[str, Any]:
     import httpx
     from playwright.sync_api import sync_playwright
 
+    from benchmarks import stop_process
     from controller.errors import InputError
-    from phrilab.benches import stop_process
     from phrilab.browser import chromium_path, launch
 
     chromium_path()  # fail early, with the fix, if it is not installed

@@ -13,11 +13,11 @@ start of a trial or a gap in its records.
 Labels per sample: a simulated trial's ground truth (`truth`); in the database, the onsets
 that `server.models.best_labels` picks (manual, then truth, then auto), else the records'
 ground truth; a trial file without ground truth gets the automatic suggestions
-(`controller.labels`). Unlabelled trials are left out (and counted).
+(`analysis.labels`). Unlabelled trials are left out (and counted).
 
 Which samples: from the start of the trial to RETRACT (the first sample whose phase is
 TARGET), as the paper labelled its recordings up to the target depth and as
-`controller.metrics` analyses them; `whole_trial=True` keeps the retract too.
+`analysis.metrics` analyses them; `whole_trial=True` keeps the retract too.
 
 Split: 75/25 by trial (or by participant), never windows of one trial on both sides. A split
 of windows (the paper's) leaks: neighbouring windows of one trial share 59 of 60 samples, so
@@ -39,8 +39,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from analysis.labels import labels_from_onsets, rate_from_times, suggest_onsets
 from controller.errors import InputError
-from controller.labels import labels_from_onsets, rate_from_times, suggest_onsets
 from controller.mlp import TRANSFORMS, feature_transform
 from controller.sources import FEATURES
 from controller.subtask import N_CLASSES, NAMES

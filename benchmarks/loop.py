@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from phrilab.benches import stop_process
+from benchmarks import stop_process
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -10,6 +10,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from analysis.stability import ContactLoop
 from controller.conditions import parse_condition
 from controller.loop import LoopConfig
 from controller.sim.material import Material
@@ -17,7 +18,6 @@ from controller.sim.participant import FAST, Participant, draw_trial
 from controller.sim.plant import DrillModel, PlantConfig, RobotModel, Scene, SensorModel
 from controller.sim.runner import run_trials
 from controller.sources import OracleSource
-from controller.stability import ContactLoop
 from controller.trial import TrialSettings
 
 
@@ -29,7 +29,7 @@ def plant_contact_loop(
     robot: RobotModel | None = None,
     rate_hz: float = 500.0,
 ) -> ContactLoop:
-    """The linear Contact loop of the simulated plant, for controller.stability.
+    """The linear Contact loop of the simulated plant, for analysis.stability.
 
     G(s): the robot's lag and delay, plus half a cycle for the loop's zero-order hold.
     Z_h: the arm, with the drill body's mass (the interaction sensor sees it accelerate).

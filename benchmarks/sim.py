@@ -21,7 +21,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.sim.study import preset, simulate_study
+    from analysis.study import preset, simulate_study
 
     spec = preset(args.preset, seed=args.seed, labels="oracle", rate_hz=args.rate)
     result = simulate_study(spec, jobs=args.jobs)

@@ -19,7 +19,7 @@ The paper's labelling rule (Sec. 2.5), made robust and reproducible:
 Pure functions of arrays (numpy only); thresholds in `OnsetConfig`, tuned on simulated
 training trials and checked on the testing ones (docs/classifier.md quotes the errors).
 
-    from controller.labels import suggest_onsets
+    from analysis.labels import suggest_onsets
     suggest_onsets(trial.records)   # {"driving": t_s or None, "contact": t_s or None}
 """
 

@@ -96,8 +96,8 @@ def measure(
         root = Path(scratch)
         simulate_s = None
         if study is None:
-            from controller.sim.study import preset as make_spec
-            from controller.sim.study import simulate_study, write_study
+            from analysis.study import preset as make_spec
+            from analysis.study import simulate_study, write_study
 
             spec = make_spec(preset, seed=seed, participants=participants, reps=reps)
             t0 = time.perf_counter()

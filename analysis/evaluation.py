@@ -3,7 +3,7 @@
     phrilab evaluate --model model.phm --data studies/testing --json
     phrilab evaluate --source rules --data studies/testing
 
-    from server.evaluation import evaluate, mlp_labeller
+    from analysis.evaluation import evaluate, mlp_labeller
     result = evaluate(load_trials("studies/testing"), mlp_labeller(load_model("model.phm")))
     result.to_json()
 
@@ -35,13 +35,13 @@ from typing import Any
 
 import numpy as np
 
+from analysis.datasets import LabelledTrial
 from controller.errors import InputError
 from controller.loop import LoopConfig
 from controller.mlp import MlpModel
 from controller.processor import SubtaskProcessor
 from controller.sources import FEATURES, Observation, SubtaskSource
 from controller.subtask import CONTACT, DRIVING, IDLE, N_CLASSES, NAMES
-from server.datasets import LabelledTrial
 
 # ---------------------------------------------------------------------------------- metrics
 

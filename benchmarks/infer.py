@@ -6,7 +6,7 @@ torch eager, interleaved in one run (B = 1, as in the real-time loop).
 
 numpy: `MlpSource`'s B = 1 forward pass on the window view (normalise, 6 layers, softmax).
 source: the whole `MlpSource.update` of one cycle (window push, checks, forward, outputs).
-torch: the same model as a torch module (`server.training.torch_reference`), torch.no_grad,
+torch: the same model as a torch module (`analysis.training.torch_reference`), torch.no_grad,
 one thread, on a (1, 180) tensor of the same window. Without --model: random weights of the
 paper's shape (180 -> 5 x 75 -> 3). The paper: 2.8 ms per window (C++ TensorFlow, Xeon W-2123).
 """
@@ -55,9 +55,9 @@ def measure(model: Any, windows: int, seed: int = 1) -> dict[str, Any]:
     import numpy as np
     import torch
 
+    from analysis.training import torch_reference
     from controller.mlp import MlpSource
     from controller.sources import Observation
-    from server.training import torch_reference
 
     torch.set_num_threads(1)
     ref = torch_reference(model)

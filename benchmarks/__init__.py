@@ -1,4 +1,5 @@
-"""Benchmarks behind `phrilab bench NAME`: each module has configure(parser) and run(args)."""
+"""Benchmarks, in one place: the modules behind `phrilab bench NAME` (each has configure(parser)
+and run(args)) and the stand-alone measurement scripts (`python benchmarks/NAME.py --help`)."""
 
 from __future__ import annotations
 
