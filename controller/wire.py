@@ -99,6 +99,33 @@ class TrialPhase(IntEnum):
         """The participant is driving the robot through the admittance controller."""
         return TrialPhase.ARMED <= self <= TrialPhase.RETRACTED
 
+    @property
+    def running(self) -> bool:
+        """A trial is under way (homing included): the one definition of "trial is running"
+        for the controller, the recorder and the experiment manager."""
+        return TrialPhase.HOMING <= self <= TrialPhase.RETRACTED
+
+    @property
+    def label(self) -> str:
+        """The phase as files, the API and the status document spell it ("contact")."""
+        return self.name.lower()
+
+    @classmethod
+    def from_label(cls, label: str) -> TrialPhase:
+        """The phase of a label ("contact"); ValueError naming an unknown one."""
+        try:
+            return cls[label.upper()]
+        except KeyError:
+            raise ValueError(f"unknown trial phase {label!r}") from None
+
+
+def phase_label(code: int) -> str | None:
+    """The label of a phase code, None for a code no phase has (a newer controller's)."""
+    try:
+        return TrialPhase(code).label
+    except ValueError:
+        return None
+
 
 class SafetyFlag(IntFlag):
     """Why the safety layer changed a command or stopped the robot (bits of `safety_flags`)."""
