@@ -59,7 +59,7 @@ STILL_MPS = 0.001
 @dataclass(frozen=True)
 class ControllerConfig:
     data_dir: Path
-    robot: str = "sim"  # sim | udp://HOST:PORT
+    robot: str = "sim"  # sim | udp://HOST:PORT | franka://HOST
     sensors: str = "sim"  # sim (forces in the robot's state) | netft://HOST_INT,HOST_H
     rate_hz: float = 500.0
     time_scale: float = 1.0  # sim only: run the simulated robot this much faster
@@ -81,8 +81,21 @@ class ControllerConfig:
             raise InputError(f"time scale must be 0.1-50, got {self.time_scale}")
         if self.time_scale != 1.0 and self.robot != "sim":
             raise InputError("--time-scale only applies to the simulated robot")
-        if not (self.robot == "sim" or self.robot.startswith("udp://")):
-            raise InputError(f"unknown robot {self.robot!r} (sim or udp://HOST:PORT)")
+        if self.robot.startswith("franka://"):
+            from controller.drivers.franka import RATE_HZ, parse_franka_url
+
+            franka = parse_franka_url(self.robot)
+            if self.rate_hz != RATE_HZ:
+                raise InputError(f"rate: the Franka robot runs at {RATE_HZ:g} Hz, use --rate 1000")
+            if self.sensors == "sim" and franka.forces != "estimate":
+                raise InputError(
+                    "sensors: a Franka robot needs --sensors netft://HOST_INT,HOST_H, or "
+                    "forces=estimate in its URL for its own (lower-quality) force estimate"
+                )
+        elif not (self.robot == "sim" or self.robot.startswith("udp://")):
+            raise InputError(
+                f"unknown robot {self.robot!r} (sim, udp://HOST:PORT or franka://HOST)"
+            )
         if not (self.sensors == "sim" or self.sensors.startswith("netft://")):
             raise InputError(f"unknown sensors {self.sensors!r} (sim or netft://HOST,HOST)")
 
@@ -101,6 +114,10 @@ def make_robot(cfg: ControllerConfig) -> RobotDriver:
                 seed=cfg.sim_seed,
             )
         )
+    if cfg.robot.startswith("franka://"):
+        from controller.drivers.franka import FrankaRobot, parse_franka_url
+
+        return FrankaRobot(parse_franka_url(cfg.robot))
     from controller.drivers.udp import UdpRobot, parse_udp_url
 
     return UdpRobot(parse_udp_url(cfg.robot, rate_hz=cfg.rate_hz))

@@ -2,6 +2,7 @@
 
     phrilab controller --robot sim --rate 500 --data-dir data
     phrilab controller --robot udp://127.0.0.1:30200 --rate 500 --data-dir data
+    phrilab controller --robot franka://172.16.0.2 --rate 1000 --sensors netft://10.0.0.11,10.0.0.12
     phrilab controller --robot sim --time-scale 5 --sim-participant fast --data-dir /tmp/d
 
 It streams every cycle to shared memory, logs every trial to DATA/trials/, and takes
@@ -18,7 +19,11 @@ from controller.process import ControllerConfig, run_controller
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--robot", default="sim", help="sim, or udp://HOST:PORT (a robot peer)")
+    parser.add_argument(
+        "--robot",
+        default="sim",
+        help="sim, udp://HOST:PORT (a robot peer) or franka://HOST (docs/robots.md)",
+    )
     parser.add_argument(
         "--sensors", default="sim", help="sim (in the robot's state) or netft://HOST_INT,HOST_H"
     )

@@ -22,7 +22,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, help="HTTP port (default 8000)")
     parser.add_argument("--database-url", help="SQLAlchemy URL (default DATA_DIR/phrilab.db)")
     parser.add_argument("--data-dir", type=Path, help="database, trial logs, models (./data)")
-    parser.add_argument("--robot", help="sim (default) or udp://HOST:PORT (a robot peer)")
+    parser.add_argument(
+        "--robot",
+        help="sim (default), udp://HOST:PORT (a robot peer) or franka://HOST (docs/robots.md)",
+    )
     parser.add_argument("--sensors", help="sim (default) or netft://HOST_INT,HOST_H")
     parser.add_argument("--rate", type=int, help="control-loop rate, Hz: 500 (default) or 1000")
     sim = parser.add_argument_group("simulated robot")
