@@ -29,6 +29,7 @@ NETFT_DEFAULT_PORT = 49152
 
 _HOST = r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?)"
 _ROBOT_RE = re.compile(rf"^udp://{_HOST}:(?P<port>[0-9]{{1,5}})$")
+_FRANKA_RE = re.compile(r"^franka://[^/?#\s]+(\?\S*)?$")
 _NETFT_RE = re.compile(rf"^netft://{_HOST}(:(?P<port>[0-9]{{1,5}}))?$")
 
 
@@ -79,7 +80,8 @@ class Settings(BaseSettings):
     """Port of the live view (viser)."""
 
     robot: str = "sim"
-    """`sim` (in-process plant) or `udp://HOST:PORT` (a UDP robot peer)."""
+    """`sim` (in-process plant), `udp://HOST:PORT` (a UDP robot peer) or `franka://HOST`
+    (a Franka arm through libfranka, docs/robots.md)."""
 
     sensors: str = "sim"
     """`sim`, or one or two comma-separated `netft://HOST[:PORT]` URLs (F_int first, then F_h)."""
@@ -109,8 +111,18 @@ class Settings(BaseSettings):
     @classmethod
     def _robot_valid(cls, robot: str) -> str:
         robot = robot.strip()
+        if _FRANKA_RE.match(robot):
+            from controller.drivers.franka import parse_franka_url
+
+            try:
+                parse_franka_url(robot)
+            except InputError as exc:
+                raise ValueError(str(exc)) from None
+            return robot
         if robot != "sim" and _ROBOT_RE.match(robot) is None:
-            raise ValueError(f"robot must be 'sim' or udp://HOST:PORT, not {robot!r}")
+            raise ValueError(
+                f"robot must be 'sim', udp://HOST:PORT or franka://HOST, not {robot!r}"
+            )
         if robot != "sim":
             parse_endpoint(robot)
         return robot
@@ -152,8 +164,8 @@ class Settings(BaseSettings):
 
     @property
     def robot_endpoint(self) -> tuple[str, int] | None:
-        """(host, port) of the UDP robot peer; None for the simulation."""
-        return None if self.robot == "sim" else parse_endpoint(self.robot)
+        """(host, port) of the UDP robot peer; None for the simulation and a Franka robot."""
+        return None if not self.robot.startswith("udp://") else parse_endpoint(self.robot)
 
     @property
     def sensor_endpoints(self) -> list[tuple[str, int]]:
