@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.phrilab-installed
 
-.PHONY: run test test-fast lint system-deps bench clean
+.PHONY: run test test-fast lint system-deps franka-sim bench clean
 
 # Create or refresh the virtual environment whenever the pins change.
 $(STAMP): pyproject.toml requirements.lock
@@ -21,12 +21,16 @@ run: $(STAMP)
 system-deps:
 	@bash scripts/system-deps.sh
 
+# The test robot for the franka tests: franka-sim in its own pinned environment (docs/robots.md).
+franka-sim:
+	@PYTHON=$(PYTHON) bash scripts/franka-sim-env.sh
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-test: $(STAMP) system-deps lint
+test: $(STAMP) system-deps franka-sim lint
 	$(BIN)/pytest
 
 # The fast set, for a developer's edit-test cycle.
@@ -37,4 +41,4 @@ bench: $(STAMP)
 	$(BIN)/phrilab bench all
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build *.egg-info
+	rm -rf $(VENV) .venv-franka-sim .pytest_cache .mypy_cache .ruff_cache build *.egg-info
