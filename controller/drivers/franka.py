@@ -49,6 +49,8 @@ import ipaddress
 import math
 import os
 import re
+import select
+import socket
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -85,6 +87,8 @@ _AXES: Final = {"x": 0, "y": 1, "z": 2}
 _HOSTNAME_LABEL = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?$")
 _ERROR_NAMES = re.compile(r'"([a-z_0-9]+)"')
 _STOP_WAIT_S: Final = 1.0  # disconnect(): time allowed to brake to rest before finishing
+LOST_AFTER_S: Final = 1.0  # no state for this long: the link is lost (libfranka's UDP timeout)
+SETTLE_S: Final = 0.1  # after a recovery or a reconnection: the loop runs on its own first
 
 
 @dataclass(frozen=True)
@@ -213,11 +217,12 @@ def parse_franka_url(text: str, **options: Any) -> FrankaConfig:
 class RateLimiter:
     """A scalar velocity command made continuous up to jerk, one step per robot cycle (dt s).
 
-    Per step, with e = v_target - v: the acceleration that still lets the command stop at the
-    target under the jerk bound, a* = sign(e) min(a_max, sqrt(2 j_max |e|), |e| / dt), moved
-    toward from the last acceleration by at most j_max dt; then v += a dt. So |v| <= v_max (the
-    target is clamped), |dv/dt| <= a_max and |d2v/dt2| <= j_max exactly in the discrete sense
-    the FCI checks (backward differences over 1 ms).
+    Per step, with e = v_target - v: the largest acceleration toward the target from which a
+    ramp down at the jerk bound still ends at the target (the discrete braking distance),
+    a* = sign(e) min(a_max, j (sqrt(dt^2 / 4 + 2 |e| / j) - dt / 2), |e| / dt), reached from
+    the last acceleration by at most j_max dt; then v += a dt. Backward differences over 1 ms,
+    as the FCI checks them, thus stay within a_max and j_max exactly; v overshoots a target
+    (and the clamp v_max) by at most j_max dt^2 (2 mm/s at the defaults).
     """
 
     def __init__(self, v_max: float, a_max: float, j_max: float, dt: float = PERIOD_S) -> None:
@@ -250,7 +255,9 @@ class RateLimiter:
         dt, jdt = self.dt, self.j_max * self.dt
         if e == 0.0 and abs(a) <= jdt:
             return (v, 0.0) if a != 0.0 else (v, a)
-        mag = min(self.a_max, math.sqrt(2.0 * self.j_max * abs(e)), abs(e) / dt)
+        j = self.j_max
+        braking = j * (math.sqrt(0.25 * dt * dt + 2.0 * abs(e) / j) - 0.5 * dt)
+        mag = min(self.a_max, braking, abs(e) / dt)
         want = math.copysign(mag, e)
         a_new = min(max(want, a - jdt), a + jdt)
         a_new = min(max(a_new, -self.a_max), self.a_max)
@@ -271,6 +278,7 @@ class FrankaStats:
     recoveries: int = 0  # automatic error recoveries run on reset
     reconnects: int = 0
     robot_success_rate: float = 1.0
+    waits_without_gil: bool = False  # libfranka's state socket found (see _state_ready)
     last_fault: str = ""
 
     def as_dict(self) -> dict[str, Any]:
@@ -315,6 +323,7 @@ class FrankaRobot(RobotDriver):
         self._w = np.zeros(7)  # axis . J[:3]: joint velocities -> v along the axis
         self._estop = False
         self._pf: Any = None  # the pylibfranka module
+        self._fd: int | None = None  # libfranka's UDP state socket, waited on without the GIL
         self.last_sent_mps = 0.0  # what the robot thread last wrote along the axis
         self.robot_v_cmd_mps = math.nan  # the robot's echo of the command it received (O_dP_EE_c)
 
@@ -353,6 +362,7 @@ class FrankaRobot(RobotDriver):
         self._s = _Shared()
         self.stats = FrankaStats()
         state = self._open()  # raises DriverError: nothing to recover from at start
+        self._s.alive = True
         if state.current_errors:
             self._fault(FAULT_REFLEX, f"the robot reports errors: {state.current_errors}")
         self._thread = threading.Thread(target=self._run, name="franka", daemon=True)
@@ -461,8 +471,10 @@ class FrankaRobot(RobotDriver):
         """Connect to the robot, set its collision behaviour; its first state."""
         pf, cfg = self._pf, self.config
         rt = pf.RealtimeConfig.kEnforce if cfg.realtime == "enforce" else pf.RealtimeConfig.kIgnore
+        before = _udp_sockets()
         try:
             robot = pf.Robot(cfg.host, rt)
+            new = _udp_sockets() - before
             model = robot.load_model()
             torques = list(cfg.collision_torques_nm)
             wrench = list(cfg.collision_wrench)
@@ -471,14 +483,14 @@ class FrankaRobot(RobotDriver):
         except Exception as exc:  # pylibfranka raises RuntimeError subclasses
             raise DriverError(f"robot {self._label()}: cannot connect: {exc}") from exc
         self._robot, self._model = robot, model
+        self._fd = new.pop() if len(new) == 1 else None
+        self.stats.waits_without_gil = self._fd is not None
         pose = np.asarray(state.O_T_EE, dtype=float).reshape(4, 4, order="F")
         if self._p0 is None:  # the origin and the axis outlive reconnects: x must not jump
             axis = np.asarray(cfg.axis, dtype=float)
             self._axis_base = pose[:3, :3] @ axis if cfg.frame == "tool" else axis
             self._p0 = pose[:3, 3].copy()
         self._update_projection(state)
-        with self._cond:
-            self._s.alive = True
         return state
 
     def _update_projection(self, state: Any) -> None:
@@ -499,7 +511,9 @@ class FrankaRobot(RobotDriver):
         t_s = state.time.to_sec()
         tw = state.O_dP_EE_c
         self.robot_v_cmd_mps = a[0] * tw[0] + a[1] * tw[1] + a[2] * tw[2]
-        self.stats.robot_success_rate = float(state.control_command_success_rate)
+        rate = float(state.control_command_success_rate)
+        if math.isfinite(rate):  # undefined (NaN) before the robot has counted commands
+            self.stats.robot_success_rate = rate
         with self._cond:
             s = self._s
             s.state = (int(round(t_s * 1e3)), t_s, float(x), v, f_int, f_h, fault)
@@ -560,6 +574,8 @@ class FrankaRobot(RobotDriver):
             self._fault(FAULT_COMMAND, f"cannot start the motion: {exc}")
             return
         self.limiter.reset()
+        with self._cond:  # a command sent while faulted is stale: the motion starts at rest
+            self._s.command = 0.0
         try:
             self._control(ctl)
         finally:
@@ -574,6 +590,9 @@ class FrankaRobot(RobotDriver):
         seen = s.commands
         stop_by = math.inf
         while True:
+            if not self._state_ready():
+                self._fault(FAULT_CONNECTION, f"no state for {LOST_AFTER_S:g} s")
+                return
             try:
                 state, _ = ctl.readOnce()
             except pf.NetworkException as exc:
@@ -630,12 +649,35 @@ class FrankaRobot(RobotDriver):
                 return
             self._update_projection(state)  # for the next state: J moves little in 1 ms
 
+    def _state_ready(self) -> bool:
+        """Wait for the robot's next state datagram with the interpreter released; False when
+        none came within LOST_AFTER_S. pylibfranka holds the GIL while its readOnce blocks
+        (up to a period, and 1 s when the robot is gone), which would stop every other thread
+        of the controller, the loop's included; called with a state queued it returns at once."""
+        if self._fd is None:
+            return True  # socket not found: readOnce blocks (and holds the GIL) itself
+        try:
+            ready, _, _ = select.select([self._fd], [], [], LOST_AFTER_S)
+        except (OSError, ValueError):
+            return True  # let readOnce report what happened to the socket
+        return bool(ready)
+
     def _monitor(self) -> None:
-        """Faulted: publish states without control until the operator's reset, then recover."""
+        """Faulted: publish states without control until the operator's reset, then recover.
+        At most one a robot period: without a motion libfranka's read_once returns as fast
+        as it is called (franka-sim's idle stream is not paced), and the loop follows it."""
         pf, s = self._pf, self._s
+        next_t = time.monotonic()
         while not s.stop:
             if self._take_reset():
                 self._recover()
+                return
+            now = time.monotonic()
+            if next_t > now:
+                time.sleep(next_t - now)
+            next_t = max(next_t + PERIOD_S, time.monotonic() - PERIOD_S)
+            if not self._state_ready():
+                self._fault(FAULT_CONNECTION, f"no state for {LOST_AFTER_S:g} s")
                 return
             try:
                 state = self._robot.read_once()
@@ -643,8 +685,7 @@ class FrankaRobot(RobotDriver):
                 self._fault(FAULT_CONNECTION, str(exc))
                 return
             except Exception:
-                time.sleep(PERIOD_S)  # the robot is busy with another operation: next cycle
-                continue
+                continue  # the robot is busy with another operation: next period
             self._update_projection(state)
             self._publish(state, s.fault)
 
@@ -659,7 +700,20 @@ class FrankaRobot(RobotDriver):
                     s.fault_text = f"robot fault: recovery failed ({self._label()}: {exc})"
                 return
             self.stats.recoveries += 1
+            self._settle()
         self._clear_fault()
+
+    def _settle(self) -> None:
+        """After a blocking libfranka call (recovery, connection: it holds the interpreter for
+        tens of milliseconds), let the loop cycle on its own clock for SETTLE_S before states
+        flow again: it reads the force sensors meanwhile, whose freshness check would else
+        fail on the first state."""
+        with self._cond:
+            self._s.alive = False
+            self._cond.notify_all()
+        time.sleep(SETTLE_S)
+        with self._cond:
+            self._s.alive = True
 
     def _reconnect_on_reset(self) -> None:
         """No connection: wait for the operator's reset, then connect again."""
@@ -678,9 +732,34 @@ class FrankaRobot(RobotDriver):
                 s.fault_text = f"robot fault: reconnect failed ({exc})"
             return
         self.stats.reconnects += 1
+        self._settle()
         self._clear_fault()
         if state.current_errors:
             self._fault(FAULT_REFLEX, f"the robot reports errors: {state.current_errors}")
+
+
+def _udp_sockets() -> set[int]:
+    """This process's UDP socket descriptors (Linux /proc): libfranka's state socket is the
+    one that a Robot() adds."""
+    found: set[int] = set()
+    try:
+        names = os.listdir("/proc/self/fd")
+    except OSError:
+        return found
+    for name in names:
+        fd = int(name)
+        try:
+            if not os.readlink(f"/proc/self/fd/{fd}").startswith("socket:"):
+                continue
+            probe = socket.socket(fileno=os.dup(fd))
+        except OSError:
+            continue
+        try:
+            if probe.type == socket.SOCK_DGRAM:
+                found.add(fd)
+        finally:
+            probe.close()
+    return found
 
 
 def _above_the_loop() -> None:
