@@ -531,6 +531,15 @@ class Controller:
             self._robot_lost(f"force sensor: {exc}")
             return float("nan"), float("nan")
 
+    def _drain_sensors(self) -> None:
+        """A cycle without robot state still reads the sensors (their streams keep coming):
+        else the first reading when the robot is back looks stale and faults the station."""
+        for sensor in self.sensors or ():
+            try:
+                sensor.read()
+            except DriverError:
+                pass  # reported when a robot state needs the forces
+
     def cycle_once(self) -> None:
         while self._inbox:
             self._apply(self._inbox.popleft())
@@ -544,6 +553,8 @@ class Controller:
         self.timer.computing()
         obs = self._obs
         obs.t_s = (time.perf_counter_ns() - self.t0_ns) / 1e9 * self.cfg.time_scale
+        if st is None and self.sensors is not None:
+            self._drain_sensors()
         if st is not None:
             self.state = st
             f_int, f_h = self._forces(st)
