@@ -132,6 +132,12 @@ def make_sensors(cfg: ControllerConfig) -> tuple[ForceSensor, ForceSensor] | Non
     return NetFTSensor(inter), NetFTSensor(human)
 
 
+def _finite(value: float) -> float | None:
+    """A status number, None when not finite (a failed sensor's NaN is not JSON)."""
+    value = float(value)
+    return value if np.isfinite(value) else None
+
+
 def _axis(sensor: ForceSensor) -> float:
     """The drilling-axis force of a sensor's newest reading (its configured axis and sign)."""
     reading = sensor.read()
@@ -442,10 +448,10 @@ class Controller:
             "robot": {
                 "driver": self.cfg.robot,
                 "fault": self.robot_fault,
-                "x_m": st.x_m if st else None,
-                "v_mps": st.v_mps if st else None,
-                "f_int_n": float(self._obs.f_int_n),
-                "f_h_n": float(self._obs.f_h_n),
+                "x_m": _finite(st.x_m) if st else None,
+                "v_mps": _finite(st.v_mps) if st else None,
+                "f_int_n": _finite(self._obs.f_int_n),
+                "f_h_n": _finite(self._obs.f_h_n),
                 "link": link if isinstance(link, dict) else None,
             },
             "sensors": {"driver": self.cfg.sensors, "bias_n": self.bias.tolist()},
