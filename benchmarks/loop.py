@@ -2,12 +2,15 @@
 
     phrilab bench loop --rate 1000 --seconds 60 --json
     phrilab bench loop --rate 500 --seconds 60 --robot udp --json
+    phrilab bench loop --robot franka-sim --seconds 60 --json
 
 A controller process runs the full chain every cycle — window, MLP-sized inference (the
 given model, or random weights of the paper's shape), subtask processor, adaptation, FOAC
 with its full memory (condition C3), safety — against the simulated plant (in-process, or
-the UDP robot peer as a separate process), trial after trial, while another process reads
-the shared-memory stream. Compute time and lateness come from every cycle's record (read by
+the UDP robot peer as a separate process, or the franka-sim test robot through libfranka with
+two emulated Net F/T boxes whose force swings +-10 N at 0.5 Hz), trial after trial, while
+another process reads the shared-memory stream. Compute time and lateness come from every
+cycle's record (read by
 that process); missed deadlines from the controller's own timer.
 """
 
@@ -33,7 +36,7 @@ from benchmarks import stop_process
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz")
     parser.add_argument("--seconds", type=float, default=60.0, help="measured duration")
-    parser.add_argument("--robot", choices=("sim", "udp"), default="sim")
+    parser.add_argument("--robot", choices=("sim", "udp", "franka-sim"), default="sim")
     parser.add_argument("--model", help="classifier model file (default: random weights)")
     parser.add_argument("--condition", default="C3")
     parser.add_argument(
@@ -158,6 +161,27 @@ def start_controller(
     return proc, client
 
 
+def _start_franka(tmp: Path, started: list[Any]) -> tuple[str, list[str]]:
+    """franka-sim on a loopback address (FCI limits and communication constraints enforced)
+    and two Net F/T emulators; the controller's --robot and --sensors. Appends what it
+    started to `started` (each has stop())."""
+    import math
+
+    from benchmarks.franka_sim import FrankaSim
+    from controller.drivers.netft_emulator import NetFTEmulator
+
+    t0 = time.monotonic()
+
+    def push() -> tuple[float, ...]:  # a participant pushing and pulling: x stays near home
+        return (0.0, 0.0, 10.0 * math.sin(math.pi * (time.monotonic() - t0)), 0.0, 0.0, 0.0)
+
+    started.append(FrankaSim.start(log_dir=tmp))
+    boxes = [NetFTEmulator(push, name=n).start() for n in ("interaction", "human")]
+    started.extend(boxes)
+    ports = ",".join(f"127.0.0.1:{b.port}" for b in boxes)
+    return started[0].url, ["--sensors", f"netft://{ports}"]
+
+
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
@@ -169,6 +193,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     model = Path(args.model) if args.model else random_model(tmp / "random.phm", args.rate)
     procs: list[subprocess.Popen[bytes]] = []  # the peer, if any, then the controller
     robot = "sim"
+    sensors: list[str] = []
+    franka: list[Any] = []  # the franka-sim server and the two Net F/T boxes, if any
     try:
         if args.robot == "udp":
             port = _free_port()
@@ -192,7 +218,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             procs.append(peer)
             robot = f"udp://127.0.0.1:{port}"
             time.sleep(1.0)
-        extra = ["--robot", robot] + (["--no-warm"] if args.no_warm else [])
+        if args.robot == "franka-sim":
+            robot, sensors = _start_franka(tmp, franka)
+        extra = ["--robot", robot, *sensors] + (["--no-warm"] if args.no_warm else [])
         ctl, client = start_controller(tmp, args.rate, *extra)
         procs.append(ctl)
         client.request("load_model", path=str(model))
@@ -203,6 +231,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         first = client.request("status")
         start, granted = first["loop"], first["os"]
         steal0 = _steal_ms()
+        load0 = os.getloadavg()[0]
         reader.start()
         end = time.monotonic() + args.seconds
         trial = trials = refused = faulted = 0
@@ -235,7 +264,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                         client.request("reset")
             time.sleep(0.2)
         reader.join(timeout=args.seconds + 30)
-        stop = client.request("status")["loop"]
+        final = client.request("status")
+        stop, link = final["loop"], final["robot"]["link"]
         steal1 = _steal_ms()
         client.request("shutdown")
         data = np.load(out)
@@ -246,6 +276,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         for i, p in enumerate(reversed(procs)):  # the controller (shut down above), the peer
             # the peer runs until told; SIGTERM lets it restore the OS state
             stop_process(p, signal.SIGTERM if i > 0 else None)
+        for thing in reversed(franka):
+            thing.stop()
     compute, late = data["compute"], data["late"]
 
     def pct(a: Any) -> dict[str, float]:
@@ -274,12 +306,18 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "os": granted,
         # the VM's vCPUs taken away by the host during the run (both CPUs): stalls of 1-6 ms
         "host_steal_ms": None if steal0 is None or steal1 is None else steal1 - steal0,
+        # other work on the machine: 1-minute load average at the start and the end
+        "load_avg": [load0, os.getloadavg()[0]],
+        "robot_link": link,
     }
 
 
 def run(args: argparse.Namespace) -> int:
     if args.records is not None and not args.records.parent.is_dir():
         print(f"phrilab bench loop: --records: no directory {args.records.parent}", file=sys.stderr)
+        return 2
+    if args.robot == "franka-sim" and args.rate != 1000:
+        print("phrilab bench loop: --robot franka-sim runs at --rate 1000 only", file=sys.stderr)
         return 2
     out = measure(args)
     if args.json:
