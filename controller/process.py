@@ -395,6 +395,8 @@ class Controller:
     def _cmd_reset(self) -> dict[str, Any]:
         if "stopped arriving" in self.robot_fault:
             raise InputError(f"no robot state ({self.robot_fault}); reconnect the robot first")
+        if self.robot_fault.startswith("force"):
+            self.robot_fault = ""  # a sensor still failing faults again at its next reading
         self.loop.safety.reset()
         self.robot.set_estop(False)
         self.robot.request_reset()
@@ -641,6 +643,7 @@ class Controller:
         status.start()
         self.event(EventKind.INFO, text=f"controller {__version__} at {self.rate_hz:g} Hz")
         try:
+            self._drain_sensors()  # vouches for their freshness: connecting took time
             self.cycle_once()  # the first state, before anyone can ask for a trial
             self.timer.done()
             self.channel.start()
