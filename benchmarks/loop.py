@@ -235,6 +235,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         reader.start()
         end = time.monotonic() + args.seconds
         trial = trials = refused = faulted = 0
+        last_refusal = ""
         phase = "none"
         while time.monotonic() < end:
             status = client.request("status")
@@ -260,6 +261,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                     if "not ready" not in str(exc) and "reset it first" not in str(exc):
                         raise
                     refused += 1
+                    last_refusal = str(exc)
                     with contextlib.suppress(ChannelError):
                         client.request("reset")
             time.sleep(0.2)
@@ -300,6 +302,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "trials": trials,
         "trials_faulted": faulted,
         "arms_refused": refused,
+        "last_refusal": last_refusal,
         "robot": args.robot,
         "model": str(model) if args.model else "random weights",
         "warm": not args.no_warm,

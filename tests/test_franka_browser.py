@@ -1,0 +1,196 @@
+"""A session run from the operator console (Debian's Chromium through Playwright) against
+`phrilab serve --robot franka://... --sensors netft://...`: the franka-sim test robot through
+libfranka, two emulated ATI Net F/T boxes, and a scripted participant in this process who
+pushes the drill through free space into a workpiece (a spring 45 mm out), holds on, and pulls
+back when the prompt says RETRACT. The console arms the trial with the rules source; the
+participant's prompt page goes START -> progress -> RETRACT and the session completes.
+
+Screenshots land in artifacts/screenshots/ (franka-*.png)."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from benchmarks.franka_sim import FrankaSim
+from controller.drivers.netft_emulator import NetFTEmulator
+from controller.stream import StreamReader, stream_name
+from controller.wire import PHASE
+from phrilab.browser import chromium
+
+pytestmark = [pytest.mark.browser, pytest.mark.franka, pytest.mark.slow]
+
+SHOTS = Path(__file__).resolve().parent.parent / "artifacts" / "screenshots"
+VIEWPORT = {"width": 1366, "height": 768}
+SURFACE_M = 0.045  # the workpiece's surface along the drilling axis, from home
+STIFFNESS_NPM = 1000.0  # the workpiece pushing back
+PUSH_N = 15.0
+PULL_N = -10.0
+
+
+class Participant:
+    """Forces on the two sensors from the trial phase and the drill's position (the stream):
+    F_h the human's push, F_int = F_h minus the workpiece's reaction."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.data_dir = data_dir
+        self.phase = PHASE.NONE
+        self.x_m = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self.boxes = (
+            NetFTEmulator(lambda: (0.0, 0.0, self.forces()[0], 0.0, 0.0, 0.0), name="int"),
+            NetFTEmulator(lambda: (0.0, 0.0, self.forces()[1], 0.0, 0.0, 0.0), name="human"),
+        )
+
+    def forces(self) -> tuple[float, float]:
+        ph = self.phase
+        f_h = (
+            PUSH_N if PHASE.ARMED <= ph <= PHASE.CONTACT else PULL_N if ph == PHASE.TARGET else 0.0
+        )
+        reaction = STIFFNESS_NPM * max(0.0, self.x_m - SURFACE_M)
+        return f_h - reaction, f_h
+
+    @property
+    def sensors(self) -> str:
+        a, b = (f"netft://127.0.0.1:{box.port}" for box in self.boxes)
+        return f"{a},{b}"
+
+    def start(self) -> None:
+        for box in self.boxes:
+            box.start()
+
+    def watch(self) -> None:
+        self._thread.start()
+
+    def _watch(self) -> None:
+        reader: StreamReader | None = None
+        while not self._stop.wait(0.002):
+            if reader is None:
+                try:
+                    reader = StreamReader(stream_name(self.data_dir), start="newest")
+                except (OSError, ValueError):
+                    continue
+            recs = reader.read().records
+            if recs.size:
+                self.phase = int(recs["phase"][-1])
+                self.x_m = float(recs["x_m"][-1])
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        for box in self.boxes:
+            box.stop()
+
+
+@pytest.fixture
+def browser() -> Iterator[Any]:
+    if shutil.which("chromium") is None:
+        pytest.skip("Debian's chromium is not installed (scripts/system-deps.sh)")
+    with chromium() as b:
+        yield b
+
+
+@pytest.fixture
+def sim(tmp_path: Path) -> Iterator[FrankaSim]:
+    with FrankaSim.start(log_dir=tmp_path, comm_constraints=False) as s:
+        yield s
+
+
+@pytest.fixture
+def participant(tmp_path: Path) -> Iterator[Participant]:
+    p = Participant(tmp_path / "data")
+    p.start()
+    try:
+        yield p
+    finally:
+        p.stop()
+
+
+def test_a_franka_session_from_the_console(
+    browser: Any, sim: FrankaSim, participant: Participant, serve_process: Any
+) -> None:
+    from playwright.sync_api import expect
+
+    station = serve_process(
+        extra=[
+            "--robot",
+            f"{sim.url}?timeout_ms=300",  # the test robot shares a loaded machine
+            "--sensors",
+            participant.sensors,
+            "--rate",
+            "1000",
+            "--no-realtime",
+        ]
+    )
+    participant.watch()
+    api = station.client()
+    assert api.get("/api/controller").json()["status"]["robot"]["driver"].startswith("franka://")
+    made = api.post(
+        "/api/participants", json={"code": "F01", "consented_at": "2026-12-17T09:00:00Z"}
+    )
+    assert made.status_code == 201, made.text
+    protocol = api.post(
+        "/api/protocols", json={"name": "franka", "conditions": ["C1"], "repetitions": 1, "seed": 3}
+    )
+    assert protocol.status_code == 201, protocol.text
+    session = api.post(
+        "/api/sessions", json={"participant_code": "F01", "protocol_id": protocol.json()["id"]}
+    )
+    assert session.status_code == 201, session.text
+    sid = session.json()["id"]
+    assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+    (trial,) = api.get(f"/api/sessions/{sid}").json()["trials"]
+
+    context = browser.new_context(viewport=VIEWPORT)
+    page = context.new_page()
+    page.set_default_timeout(20_000)
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(f"{station.base_url}/?token={station.token}#/station")
+    expect(page.locator("#controller-text")).to_contain_text("Running")
+    expect(page.locator("body")).to_contain_text("franka://")
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / "franka-01-station.png"), full_page=True)
+
+    prompt = browser.new_context(viewport=VIEWPORT).new_page()
+    prompt.goto(station.base_url + "/prompt")
+    prompt.wait_for_function("() => window.phrilabPrompt && window.phrilabPrompt.connected")
+
+    page.keyboard.press("4")
+    expect(page.locator("#arm")).to_be_enabled()
+    page.select_option("#arm-source", "rules")  # no ground truth from a real robot
+    page.click("#arm")
+    deadline = time.monotonic() + 15
+    while api.get(f"/api/trials/{trial['id']}").json()["status"] == "pending":
+        if time.monotonic() > deadline:
+            page.screenshot(path=str(SHOTS / "franka-failed-arm.png"), full_page=True)
+            raise AssertionError("the console did not arm the trial")
+        time.sleep(0.1)
+    prompt.wait_for_function(
+        "() => window.phrilabPrompt.applied.some(e => e.screen === 'progress')", timeout=60_000
+    )
+    page.screenshot(path=str(SHOTS / "franka-02-trial-running.png"), full_page=True)
+    prompt.screenshot(path=str(SHOTS / "franka-03-prompt-progress.png"), full_page=True)
+    prompt.wait_for_function(
+        "() => window.phrilabPrompt.applied.some(e => e.screen === 'retract')", timeout=60_000
+    )
+    deadline = time.monotonic() + 60
+    while (status := api.get(f"/api/trials/{trial['id']}").json()["status"]) != "completed":
+        assert status in ("armed", "running"), status
+        assert time.monotonic() < deadline, status
+        time.sleep(0.1)
+    screens = prompt.evaluate("window.phrilabPrompt.applied.map(e => e.screen)")
+    assert screens.index("start") < screens.index("progress") < screens.index("retract"), screens
+    expect(page.locator("#s-summary")).to_contain_text("completed")
+    page.screenshot(path=str(SHOTS / "franka-04-session-completed.png"), full_page=True)
+    controller = api.get("/api/controller").json()["status"]
+    assert controller["robot"]["fault"] == "" and controller["robot"]["link"]["faults"] == 0
+    assert not errors, errors
