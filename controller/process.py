@@ -411,6 +411,8 @@ class Controller:
             raise InputError("cannot tare while the robot moves")
         if self.cycle < len(recent):
             raise InputError("not enough readings yet to tare")
+        if not np.isfinite(recent).all():
+            raise InputError("cannot tare: a force reading failed in the last 0.25 s")
         self.bias = self.bias + recent[:, 1:].mean(axis=0)
         self._bias_int, self._bias_h = float(self.bias[0]), float(self.bias[1])
         return {"bias_n": self.bias.tolist()}
