@@ -123,13 +123,22 @@ def make_robot(cfg: ControllerConfig) -> RobotDriver:
     return UdpRobot(parse_udp_url(cfg.robot, rate_hz=cfg.rate_hz))
 
 
-def make_sensors(cfg: ControllerConfig) -> tuple[ForceSensor, ForceSensor] | None:
+def make_sensors(
+    cfg: ControllerConfig, robot_timeout_s: float = 0.0
+) -> tuple[ForceSensor, ForceSensor] | None:
+    """The Net F/T pair, or None. A robot-paced loop reads them once per robot state, so their
+    freshness bound allows the robot's state timeout (else a slow state faults the sensors
+    first, under the wrong name)."""
     if cfg.sensors == "sim":
         return None
     from controller.drivers.netft import NetFTSensor, parse_netft_url
 
     inter, human = parse_netft_url(cfg.sensors)
-    return NetFTSensor(inter), NetFTSensor(human)
+    stale = max(inter.stale_after_s, 1.5 * robot_timeout_s)
+    return (
+        NetFTSensor(replace(inter, stale_after_s=stale)),
+        NetFTSensor(replace(human, stale_after_s=stale)),
+    )
 
 
 def _finite(value: float) -> float | None:
@@ -168,7 +177,7 @@ class Controller:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.rate_hz = cfg.rate_hz
         self.robot = make_robot(cfg)
-        self.sensors = make_sensors(cfg)
+        self.sensors = make_sensors(cfg, float(getattr(self.robot, "state_timeout_s", 0.0)))
         self._default = library()["C1"]
         self.loop = ControlLoop(
             LoopConfig(rate_hz=cfg.rate_hz, limits=cfg.limits, trial=cfg.trial),

@@ -451,9 +451,9 @@ def test_the_robot_killed_mid_trial_faults_within_the_timeout_and_reconnects_aft
         assert status["robot"]["link"]["reconnects"] == 1
         assert status["safety"]["latched"] == 0, status["safety"]
         _arm(client, 2)
-        try:
-            wait_for(lambda: client.request("status")["phase"] == "armed", 10, "armed again")
-        except AssertionError:
-            status = client.request("status")
-            raise AssertionError((status["phase"], status["robot"], status["safety"])) from None
+        running = ("armed", "driving", "contact", "target", "retracted")
+        wait_for(lambda: client.request("status")["phase"] in running, 10, "the next trial")
+        time.sleep(0.5)
+        status = client.request("status")
+        assert status["phase"] in running and status["robot"]["fault"] == "", status["robot"]
         client.request("end")
