@@ -1,7 +1,7 @@
 """A session run from the operator console (Debian's Chromium through Playwright) against
 `phrilab serve --robot franka://... --sensors netft://...`: the franka-sim test robot through
 libfranka, two emulated ATI Net F/T boxes, and a scripted participant in this process who
-pushes the drill through free space into a workpiece (a spring 45 mm out), holds on, and pulls
+pushes the drill through free space into a workpiece (a spring 30 mm out), holds on, and pulls
 back when the prompt says RETRACT. The console arms the trial with the rules source; the
 participant's prompt page goes START -> progress -> RETRACT and the session completes.
 
@@ -28,8 +28,8 @@ pytestmark = [pytest.mark.browser, pytest.mark.franka, pytest.mark.slow]
 
 SHOTS = Path(__file__).resolve().parent.parent / "artifacts" / "screenshots"
 VIEWPORT = {"width": 1366, "height": 768}
-SURFACE_M = 0.045  # the workpiece's surface along the drilling axis, from home
-STIFFNESS_NPM = 1000.0  # the workpiece pushing back
+SURFACE_M = 0.03  # the workpiece's surface along the drilling axis, from home
+STIFFNESS_NPM = 500.0  # the workpiece pushing back: 30 mm deep at rest under the push
 PUSH_N = 15.0
 PULL_N = -10.0
 
