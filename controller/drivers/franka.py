@@ -12,7 +12,8 @@ deadline; the loop exchanges the newest state and command with it:
     robot thread:  readOnce -> publish state -> wait <= answer_window_s for the loop's command
                    for that state (else keep the last one) -> rate limiter -> writeOnce
     loop thread:   read_state (waits for the published state: the robot is the loop's clock)
-                   -> compute -> send_command (hands the command to the robot thread)
+                   -> compute -> send_command (hands the command over) -> the cycle closes
+                   -> between_cycles (wakes the robot thread to write it)
 
 Why a thread and not the loop calling readOnce/writeOnce itself: libfranka's readOnce blocks
 until its own UDP timeout (1 s) when the robot goes away, and the robot aborts the motion after
@@ -427,20 +428,28 @@ class FrankaRobot(RobotDriver):
         return RobotState(seq=seq, t_s=t_s, x_m=x, v_mps=v, f_int_n=f_int, f_h_n=f_h, fault=fault)
 
     def send_command(self, v_ref_mps: float) -> float:
-        """Hand v_ref (m/s along the axis) to the robot thread for the state last read; returns
-        the velocity the rate limiter makes of it (what goes out if it is in time)."""
+        """Hand v_ref (m/s along the axis) to the robot thread for the state last read (it goes
+        out at `between_cycles`, or at the end of the answer window); returns the velocity the
+        rate limiter makes of it (what goes out if it is in time)."""
         v = float(v_ref_mps)
         if self._estop or not math.isfinite(v):
             v = 0.0
         s = self._s
-        with self._cond:
+        with self._cond:  # no wake-up here: the robot thread is woken in between_cycles
             s.command = v
             s.command_for = s.taken
             s.commands += 1
-            self._cond.notify_all()
         if s.fault:
             return 0.0
         return self.limiter.preview(v)
+
+    def between_cycles(self) -> None:
+        """The loop's cycle is closed: wake the robot thread to write the command now. Woken
+        from send_command, it would take the interpreter inside the loop's compute window
+        (the forced switch after 0.2 ms, then its ~100 us of writeOnce and Jacobian); not woken
+        at all, it writes at the end of its answer window."""
+        with self._cond:
+            self._cond.notify_all()
 
     def set_estop(self, on: bool) -> None:
         """While asserted the robot thread brakes the twist to rest (as fast as the limits
@@ -550,7 +559,6 @@ class FrankaRobot(RobotDriver):
     def _run(self) -> None:
         """The robot thread: active control while healthy; states without control while
         faulted (the loop stays on the robot's clock); recovery and reconnection on reset."""
-        _above_the_loop()
         s = self._s
         try:
             while not s.stop:
@@ -760,18 +768,6 @@ def _udp_sockets() -> set[int]:
         finally:
             probe.close()
     return found
-
-
-def _above_the_loop() -> None:
-    """The robot thread inherits the loop's FIFO priority and CPU (connect() runs after the
-    loop's real-time request): one step above it, it writes the command the moment the loop
-    hands it over instead of after the loop's cycle."""
-    try:
-        if os.sched_getscheduler(0) == os.SCHED_FIFO:
-            prio = os.sched_getparam(0).sched_priority
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(prio + 1, 99)))
-    except (OSError, AttributeError):
-        pass
 
 
 __all__ = [
