@@ -380,7 +380,7 @@ def test_a_closed_loop_admittance_trial_follows_the_admittance_law(
         _records(reader, got)
         # Each push lasts 900 loop cycles: robot time, whatever the machine's load does to
         # the wall-clock duration.
-        for force, cycles in ((STEP_N, 900), (0.0, 600), (-STEP_N, 900), (0.0, 400)):
+        for force, cycles in ((STEP_N, 900), (0.0, 600), (-STEP_N, 900), (0.0, 700)):
             start = client.request("status")["cycle"]
             forces.set(force)
             wait_for(lambda c=start + cycles: client.request("status")["cycle"] >= c, 30, "cycles")
