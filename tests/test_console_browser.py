@@ -374,3 +374,147 @@ def test_sign_in_estop_key_and_a_lost_connection(browser: Any, station: Any) -> 
     c.toast("Connection to the station is back")
     c.expect("#controller-text").to_contain_text("Running", timeout=30_000)
     assert not c.errors, c.errors
+
+
+# What the Review plot draws, read from the page: the uPlot charts (one per panel) with their
+# series (uPlot's legend rows), and per canvas the pixels within 40 of a trace colour.
+PLOT_STATE_JS = """(colors) => {
+  const rgb = (hex) => [1, 3, 5].map((k) => parseInt(hex.slice(k, k + 2), 16));
+  const near = (d, i, [r, g, b]) =>
+    Math.abs(d[i] - r) + Math.abs(d[i + 1] - g) + Math.abs(d[i + 2] - b) < 40;
+  return {
+    uplot: typeof uPlot === "function" && typeof uPlot.paths.stepped === "function",
+    charts: [...document.querySelectorAll("#rv-plot .trace-panel")].map((panel) => {
+      const canvas = panel.querySelector(".uplot canvas");
+      const d = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
+      const counts = colors.map(() => 0);
+      for (let i = 0; i < d.length; i += 4) {
+        colors.forEach((c, k) => { if (near(d, i, rgb(c))) counts[k] += 1; });
+      }
+      const labels = panel.querySelectorAll(".u-legend .u-series .u-label");
+      return {
+        title: panel.querySelector(".trace-legend strong").textContent,
+        series: [...labels].map((e) => e.textContent),
+        counts,
+      };
+    }),
+  };
+}"""
+F_H, F_INT, DRIVING, CONTACT = "#1f6feb", "#2da44e", "#7b3fd1", "#d0461b"
+
+
+def wait_handles(page: Any, condition: str) -> None:
+    """Wait until `condition` (JS, on h: the plot's data-handles, px) holds."""
+    page.wait_for_function(
+        f"() => {{ const h = JSON.parse(document.getElementById('rv-plot').dataset.handles"
+        f" || '{{}}'); return {condition}; }}"
+    )
+
+
+def test_review_plot_draws_zooms_and_moves_onsets(browser: Any, station: Any) -> None:
+    api = station.client()
+    consented = "2025-01-01T00:00:00Z"
+    made = api.post("/api/participants", json={"code": "P07", "consented_at": consented})
+    assert made.status_code == 201, made.text
+    made = api.post("/api/protocols", json={"name": "plot", "conditions": ["C1"], "repetitions": 1})
+    assert made.status_code == 201, made.text
+    body = {"participant_code": "P07", "protocol_id": made.json()["id"]}
+    session = api.post("/api/sessions", json=body).json()
+    api.post(f"/api/sessions/{session['id']}/start").raise_for_status()
+    trial_id = session["next_trial_id"]
+    api.post(f"/api/trials/{trial_id}/arm").raise_for_status()
+    c = open_console(browser, station, f"/?token={station.token}#/review/{trial_id}")
+    c.wait_trial(trial_id, "completed")
+    page = c.page
+    page.reload()  # the trial as recorded, all of it
+    wait_handles(page, "h.driving !== undefined && h.contact !== undefined")
+    labels_url = f"/api/trials/{trial_id}/labels"
+    first_t = c.get(labels_url)["t_first_s"]
+
+    # Seven uPlot charts, each with the panel's series, and the traces and markers really drawn.
+    state = page.evaluate(PLOT_STATE_JS, [F_H, F_INT, DRIVING, CONTACT])
+    assert state["uplot"]
+    charts = state["charts"]
+    assert [ch["title"] for ch in charts] == [
+        "Forces (N)",
+        "Velocity (mm/s)",
+        "Class probabilities",
+        "Labels",
+        "Damping b (N s/m)",
+        "Order α",
+        "Depth (mm)",
+    ]
+    assert charts[0]["series"] == ["F_h human", "F_int interaction"]
+    assert charts[3]["series"] == ["truth", "processed", "raw"]
+    assert [len(ch["series"]) for ch in charts] == [2, 2, 3, 3, 1, 1, 1]
+    forces = charts[0]["counts"]
+    assert forces[0] > 300 and forces[1] > 300, forces  # F_h and F_int traces
+    assert all(ch["counts"][2] > 20 and ch["counts"][3] > 20 for ch in charts), charts  # markers
+
+    plot = page.locator("#rv-plot")
+    box = plot.bounding_box()
+    assert box is not None
+
+    def handles() -> dict[str, int]:
+        return json.loads(plot.get_attribute("data-handles") or "{}")
+
+    start = handles()
+    # Pointing reads every signal under the pointer.
+    page.mouse.move(box["x"] + (start["driving"] + start["contact"]) / 2, box["y"] + 60)
+    c.expect("#rv-readout").to_contain_text("F_h")
+    c.expect("#rv-readout").to_contain_text("depth")
+    # The wheel zooms around the pointer (handles move apart), a drag pans, double-click: all.
+    page.mouse.wheel(0, -300)
+    wait_handles(page, f"h.contact - h.driving > {1.15 * (start['contact'] - start['driving'])}")
+    zoomed = handles()
+    x, y = box["x"] + (zoomed["driving"] + zoomed["contact"]) / 2, box["y"] + box["height"] * 0.5
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x + 60, y, steps=4)
+    page.mouse.up()
+    panned = handles()
+    assert panned["driving"] - zoomed["driving"] == pytest.approx(60, abs=3)
+    shot(page, "12-review-zoomed")
+    page.mouse.dblclick(x, y)
+    wait_handles(page, f"h.driving === {start['driving']} && h.contact === {start['contact']}")
+
+    # Drag the Driving onset to the right, well past Contact: it stops one sample before it.
+    contact_s = c.get(labels_url)["best"]["contact"]["onset_t_s"]
+    x, y = box["x"] + start["driving"], box["y"] + box["height"] * 0.75
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(box["x"] + start["contact"] + 100, y, steps=8)
+    page.mouse.up()
+    c.expect("#rv-driving-save").to_be_enabled()
+    c.expect("#rv-driving-save").to_be_focused()
+    clamped = float(page.input_value("#rv-driving-input"))
+    assert contact_s - 0.05 < clamped + first_t < contact_s
+    assert handles()["driving"] <= handles()["contact"]
+    page.click("#rv-driving-revert")
+    c.expect("#rv-driving-save").to_be_disabled()
+    assert handles() == start
+
+    # Drag the Contact onset 50 px to the left and save it: a manual label where it was dropped.
+    box = plot.bounding_box()  # the click on Revert scrolled the page
+    assert box is not None
+    x, y = box["x"] + start["contact"], box["y"] + box["height"] * 0.75
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x - 25, y, steps=4)
+    page.mouse.move(x - 50, y, steps=4)
+    page.mouse.up()
+    moved = float(page.input_value("#rv-contact-input"))
+    assert moved + first_t < contact_s - 0.01
+    c.key("Enter")
+    c.toast("Contact onset saved")
+    best = c.get(labels_url)["best"]["contact"]
+    assert best["source"] == "manual"
+    assert best["onset_t_s"] - first_t == pytest.approx(moved, abs=2e-3)
+    c.expect("#rv-contact-best").to_contain_text("manual")
+    assert handles()["contact"] == pytest.approx(start["contact"] - 50, abs=3)
+    page.evaluate("window.scrollTo(0, 0)")  # the focused Save button scrolled the page
+    box = plot.bounding_box()
+    assert box is not None
+    page.mouse.move(box["x"] + box["width"] * 0.5, box["y"] + 60)  # after a drag, reading again
+    c.expect("#rv-readout").to_contain_text("F_int")
+    assert not c.errors, c.errors

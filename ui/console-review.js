@@ -4,7 +4,7 @@
 // label. Below, the paper's metrics from the onsets that count.
 
 import { act, api, dateTime, go, h, num, setText, showError, subtaskName, toast } from "./console-core.js";
-import { MARKER_COLORS, TracePlot } from "./console-plot.js";
+import { MARKER_COLORS, SIGNAL_COLORS, TracePlot } from "./console-plot.js";
 
 const FIELDS = "seq,t_s,f_h_n,f_int_n,v_mps,v_ref_mps,p_idle,p_driving,p_contact,raw_label,label,truth,b_nspm,alpha,depth_m,phase";
 const MAX_POINTS = 6000;
@@ -14,8 +14,8 @@ const SUBTASK_TICKS = { "-1": "?", 0: "Idle", 1: "Driving", 2: "Contact" };
 
 const PANELS = [
   { title: "Forces", unit: "N", weight: 1.3, series: [
-    { key: "f_h_n", label: "F_h human", color: "#1f6feb" },
-    { key: "f_int_n", label: "F_int interaction", color: "#2da44e" }] },
+    { key: "f_h_n", label: "F_h human", color: SIGNAL_COLORS.f_h_n },
+    { key: "f_int_n", label: "F_int interaction", color: SIGNAL_COLORS.f_int_n }] },
   { title: "Velocity", unit: "mm/s", weight: 1.2, series: [
     { key: "v_mmps", label: "v", color: "#1f6feb" },
     { key: "v_ref_mmps", label: "v_ref", color: "#bf8700", dash: [5, 3] }] },
@@ -69,7 +69,7 @@ class ReviewPage {
     this.next = h("button", { type: "button", id: "rv-next", title: "Next trial (])" }, h("kbd", "]"), " ▶");
     this.title = h("h2", { id: "rv-title" }, "No trial chosen");
     this.facts = h("p.muted", { id: "rv-facts" });
-    this.canvas = h("canvas.plot", { id: "rv-plot", "aria-label": "Signals of the trial; drag an onset marker to correct it" });
+    this.plotBox = h("div", { id: "rv-plot", role: "img", "aria-label": "Signals of the trial; drag an onset marker to correct it" });
     this.readout = h("div.readout", { id: "rv-readout" }, "Point at the plot to read values. Wheel: zoom · drag: pan · double-click: all.");
     this.author = h("input", { id: "rv-author", maxLength: 128, placeholder: "initials", value: localStorage.getItem(AUTHOR_KEY) || "" });
     this.autoButton = h("button", { type: "button", id: "rv-auto" }, "Suggest auto onsets");
@@ -102,7 +102,7 @@ class ReviewPage {
     }
     this.metricsBody = h("tbody", { id: "rv-metrics" });
     this.metricsNote = h("p.muted.small", { id: "rv-metrics-note" });
-    this.plot = new TracePlot(this.canvas, {
+    this.plot = new TracePlot(this.plotBox, {
       panels: PANELS,
       onDraft: (subtask, t, final) => this.setDraft(subtask, t, final),
       onHover: (i) => this.hover(i),
@@ -114,7 +114,7 @@ class ReviewPage {
       h("section.card.review-card",
         h("div.review-title", h("div", this.title, this.facts)),
         this.readout,
-        h("div.plot-box", this.canvas),
+        h("div.plot-box", this.plotBox),
         h("p.muted.small", "Markers: solid thin = truth, dotted = auto, solid thick = manual, dashed = not saved yet. The tab on top marks the onset that counts; drag it to correct it.")),
       h("div.review-lower",
         h("section.card",
