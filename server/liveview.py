@@ -309,14 +309,16 @@ class PlotSpec:
 
 
 _IDLE, _DRIVING, _CONTACT = (_hex(SUBTASK_RGB[i]) for i in range(3))
+FORCE_COLORS: Final = {"f_h": "#1f6feb", "f_int": "#2da44e"}
+"""F_h and F_int as the console draws them (SIGNAL_COLORS in ui/console-plot.js)."""
 PLOTS: Final = (
     PlotSpec(
         "forces",
         "Forces (N)",
         ("f_h", "f_int"),
         (
-            {"label": "F_h", "stroke": "#2ca02c", "width": 1.5},
-            {"label": "F_int", "stroke": "#d62728", "width": 1.5},
+            {"label": "F_h", "stroke": FORCE_COLORS["f_h"], "width": 1.5},
+            {"label": "F_int", "stroke": FORCE_COLORS["f_int"], "width": 1.5},
         ),
     ),
     PlotSpec(

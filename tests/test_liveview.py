@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -28,6 +29,7 @@ from server.liveview import (
     BIN_S,
     CHANNELS,
     COLUMN,
+    FORCE_COLORS,
     MAX_BINS,
     PLOTS,
     LiveView,
@@ -237,6 +239,17 @@ def test_columns_are_in_display_units_and_the_target_only_during_a_trial() -> No
     target = c[:, COLUMN["target"]]
     assert math.isnan(target[0]) and target[1] == pytest.approx(5.0) and math.isnan(target[2])
     assert all(ch in COLUMN for spec in PLOTS for ch in spec.channels)
+
+
+def test_forces_are_drawn_in_the_consoles_colours() -> None:
+    plot_js = (Path(__file__).resolve().parent.parent / "ui" / "console-plot.js").read_text()
+    found = re.search(
+        r"SIGNAL_COLORS = \{ f_h_n: \"(#[0-9a-f]{6})\", f_int_n: \"(#[0-9a-f]{6})\" \}", plot_js
+    )
+    assert found, "SIGNAL_COLORS not found in ui/console-plot.js"
+    assert (FORCE_COLORS["f_h"], FORCE_COLORS["f_int"]) == found.groups()
+    forces = next(spec for spec in PLOTS if spec.key == "forces")
+    assert [s["stroke"] for s in forces.series] == list(found.groups())
 
 
 def test_panel_text_online_and_offline() -> None:
