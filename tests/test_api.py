@@ -5,6 +5,7 @@ is wrong, with nothing half-written."""
 
 from __future__ import annotations
 
+import re
 import warnings
 from collections.abc import Iterator
 from datetime import UTC, datetime
@@ -128,6 +129,19 @@ def test_public_pages_need_no_token_and_show_nothing_personal(app_client: Any) -
         first = ws.receive_json()
     assert first["type"] == "prompt" and first["screen"] == "waiting"
     assert "SECRET-CODE-42" not in str(first)
+
+
+def test_the_console_loads_its_plot_library_from_the_station(app_client: Any) -> None:
+    index = app_client.get("/").text
+    assert not re.search(r"""(src|href)=["']?(https?:)?//""", index)  # nothing from outside
+    assert '<script src="/ui/vendor/uplot/uPlot.iife.min.js">' in index
+    vendor = Path(__file__).resolve().parent.parent / "ui" / "vendor" / "uplot"
+    version = (vendor / "VERSION").read_text().strip()
+    served = app_client.get("/ui/vendor/uplot/uPlot.iife.min.js")
+    assert served.status_code == 200 and "javascript" in served.headers["content-type"]
+    assert served.text.startswith(f"/*! https://github.com/leeoniya/uPlot (v{version}) */")
+    assert app_client.get("/ui/vendor/uplot/uPlot.min.css").status_code == 200
+    assert f"**{version}**" in (vendor / "README.md").read_text()
 
 
 # ---------------------------------------------------------------------------- participants
