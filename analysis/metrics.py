@@ -68,6 +68,20 @@ METRIC_UNITS: Final = {
     "duration_contact_s": "s",
 }
 
+METRIC_MEANINGS: Final = {
+    "mean_f_h_driving_n": "F_h^ave: mean human force over Driving [t_d, t_c), signed",
+    "mean_v_driving_mps": "v_ave: mean end-effector velocity over Driving, signed",
+    "effort_driving_j": "E_h^tot: human effort, integral of |F_h v| dt over Driving",
+    "peak_osc_amplitude_contact_mps": (
+        "A_f^max: peak of the single-sided amplitude spectrum of the 1-20 Hz band-passed "
+        "Contact velocity (Hann window)"
+    ),
+    "peak_osc_frequency_contact_hz": "frequency of the oscillation peak",
+    "duration_driving_s": "t_c - t_d: length of Driving",
+    "duration_contact_s": "length of the first Contact run, up to the target depth",
+}
+"""One line per metric key for data dictionaries (docs/metrics.md has the full definitions)."""
+
 Window = Literal["hann", "boxcar"]
 
 
@@ -288,12 +302,7 @@ def trial_metrics(
             f"Contact segment too short: {duration_contact_s:.3g} s, {n_con} samples "
             f"(need at least {config.min_contact_s:g} s and {_MIN_CONTACT_SAMPLES} samples)"
         )
-    # The FFT needs uniform samples: resample the Contact run onto its mean-rate grid
-    # (the identity for uniformly sampled data; it absorbs loop jitter otherwise).
-    t_con = t[con]
-    fs_hz = (n_con - 1) / (t_con[-1] - t_con[0])
-    grid = t_con[0] + np.arange(n_con) / fs_hz
-    amp, f_pk = peak_oscillation(np.interp(grid, t_con, v[con]), fs_hz, config)
+    amp, f_pk = peak_oscillation(*uniform_contact(t, v, seg), config)
 
     return TrialMetrics(
         mean_f_h_driving_n=float(np.dot(f_h[drv], w) / w.sum()),
@@ -304,6 +313,20 @@ def trial_metrics(
         duration_driving_s=duration_driving_s,
         duration_contact_s=duration_contact_s,
     )
+
+
+def uniform_contact(t_s: FloatArray, v_mps: FloatArray, seg: Segments) -> tuple[FloatArray, float]:
+    """The Contact run's velocity (m/s) resampled onto its mean-rate grid, and that rate (Hz).
+
+    The FFT needs uniform samples: for uniformly sampled data this is the identity; it absorbs
+    loop jitter otherwise (t_s is the controller's clock, not a nominal one).
+    """
+    con = slice(seg.contact_start, seg.contact_stop)
+    t_con = t_s[con]
+    n_con = t_con.size
+    fs_hz = float((n_con - 1) / (t_con[-1] - t_con[0]))
+    grid = t_con[0] + np.arange(n_con) / fs_hz
+    return np.interp(grid, t_con, v_mps[con]), fs_hz
 
 
 def metrics_columns(metrics: Iterable[TrialMetrics]) -> dict[str, FloatArray]:

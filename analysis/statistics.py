@@ -109,7 +109,8 @@ class RMAnova:
 @dataclass(frozen=True, slots=True)
 class PairedT:
     """Paired t-test between two conditions over participant means; p_bonferroni is p times
-    the number of pairs compared, capped at 1."""
+    the number of pairs compared, capped at 1; dz is Cohen's d_z = mean(a - b) / sd(a - b)
+    (sd with n - 1), the paired effect size, equal to t / sqrt(n)."""
 
     condition_a: Hashable
     condition_b: Hashable
@@ -118,6 +119,7 @@ class PairedT:
     df: int
     p: float
     p_bonferroni: float
+    dz: float = float("nan")
 
 
 @dataclass(frozen=True, slots=True)
@@ -291,8 +293,32 @@ def pairwise_paired_t(table: CellTable) -> tuple[PairedT, ...]:
         t = _ratio(mean_d, sd / np.sqrt(n))
         p = 1.0 if np.isnan(t) else float(2.0 * stats.t.sf(abs(t), n - 1))
         p_adj = min(1.0, p * len(pairs))
-        out.append(PairedT(table.conditions[i], table.conditions[j], mean_d, t, n - 1, p, p_adj))
+        dz = _ratio(mean_d, sd)
+        out.append(
+            PairedT(table.conditions[i], table.conditions[j], mean_d, t, n - 1, p, p_adj, dz)
+        )
     return tuple(out)
+
+
+def condition_means(table: CellTable, confidence: float = 0.95) -> dict[Hashable, MeanCI | None]:
+    """Per condition, the mean over the participants who have it, with its t interval.
+
+    Unlike compare_table, a participant lacking another condition still counts here (each
+    column uses its own non-missing cells); None where fewer than 2 participants have one.
+    """
+    out: dict[Hashable, MeanCI | None] = {}
+    for j, c in enumerate(table.conditions):
+        column = table.means[table.counts[:, j] > 0, j]
+        out[c] = mean_ci(column, confidence) if column.size >= 2 else None
+    return out
+
+
+def relative_change(value: float, reference: float) -> float | None:
+    """(value - reference) / reference, the change against a reference condition (-0.2 is
+    20 % lower); None when the reference is zero or either value is not finite."""
+    if not (np.isfinite(value) and np.isfinite(reference)) or reference == 0.0:
+        return None
+    return float((value - reference) / reference)
 
 
 def compare_conditions(
@@ -367,9 +393,11 @@ __all__ = [
     "RMAnova",
     "compare_conditions",
     "compare_table",
+    "condition_means",
     "mean_ci",
     "pairwise_paired_t",
     "participant_means",
+    "relative_change",
     "rm_anova",
     "table_from_dict",
 ]
