@@ -363,6 +363,8 @@ def read_trial_csv(path: Path) -> TrialSignals:
             if not header:
                 raise InputError(f"{path}: the file is empty")
             missing = [c for c in CSV_COLUMNS if c not in header]
+            if missing and {"trial_id", "t_s", "v_mps"} <= set(header):
+                raise _ExportSamples()
             if missing:
                 raise InputError(
                     f"{path}: missing column(s) {', '.join(missing)} (have {', '.join(header)})"
@@ -394,6 +396,10 @@ def read_trial_csv(path: Path) -> TrialSignals:
     )
 
 
+class _ExportSamples(Exception):
+    """The CSV is an export's samples table, not a one-trial CSV."""
+
+
 def _number(path: Path, line: int, column: str, text: str | None) -> float:
     if text is None:
         raise InputError(f"{path}, line {line}: no value in column {column}")
@@ -414,8 +420,6 @@ def _label_code(path: Path, line: int, text: str | None) -> int:
         raise InputError(f"{path}, line {line}: {exc}") from None
 
 
-# File suffix -> reader. The project's own trial files (*.phtrial) get their reader here:
-# ".phtrial": a function wrapping controller.trialfile.read_trial(path) into TrialSignals.
 def signals_from_records(rec: np.ndarray) -> TrialSignals:
     """The analysed part of a trial's records (controller.wire.RECORD_DTYPE): from the start
     to the target depth (RETRACT), as the paper's recordings end there, with the ground-truth
@@ -446,27 +450,54 @@ def signals_metrics(s: TrialSignals, config: MetricsConfig | None = None) -> Tri
     return trial_metrics(s.t_s, s.v_mps, s.f_h_n, s.f_int_n, s.label, config or PAPER)
 
 
+def read_exported_trial(path: Path, trial: int | None = None) -> TrialSignals:
+    """One trial of a `phrilab export` (its samples.csv or samples.parquet, or the folder),
+    segmented as the trial table does (analysis.trials.analysed_signals): the best onset
+    labels of the export when it has them, else the records' own labels."""
+    from analysis.studysource import exported_trial
+    from analysis.trials import analysed_signals
+
+    records, onsets, chosen = exported_trial(path, trial)
+    try:
+        return analysed_signals(records, onsets)[0]
+    except InputError as exc:
+        raise InputError(f"{path}: trial {chosen}: {exc}") from None
+
+
+def _read_csv(path: Path) -> TrialSignals:
+    try:
+        return read_trial_csv(path)
+    except _ExportSamples:
+        return read_exported_trial(path)
+
+
 READERS: Final[dict[str, Callable[[Path], TrialSignals]]] = {
-    ".csv": read_trial_csv,
+    ".csv": _read_csv,
+    ".parquet": read_exported_trial,
     ".phtrial": read_trial_file,
 }
 
 
-def read_signals(path: str | Path) -> TrialSignals:
-    """A trial's signals from a file, by suffix (see READERS)."""
+def read_signals(path: str | Path, trial: int | None = None) -> TrialSignals:
+    """A trial's signals from a file, by suffix (see READERS); an export's samples file or
+    folder may hold many trials: `trial` picks one (its trial_id)."""
     p = Path(path)
+    if trial is not None or p.is_dir():
+        return read_exported_trial(p, trial)
     reader = READERS.get(p.suffix.lower())
     if reader is None:
         raise InputError(
             f"{p}: unsupported trial file type {p.suffix or '(no suffix)'!r} "
-            f"(supported: {', '.join(sorted(READERS))})"
+            f"(supported: {', '.join(sorted(READERS))}, or an export folder)"
         )
     return reader(p)
 
 
-def file_metrics(path: str | Path, config: MetricsConfig = PAPER) -> TrialMetrics:
-    """The paper's metrics for one trial file."""
-    s = read_signals(path)
+def file_metrics(
+    path: str | Path, config: MetricsConfig = PAPER, trial: int | None = None
+) -> TrialMetrics:
+    """The paper's metrics for one trial file (or one trial of an export)."""
+    s = read_signals(path, trial)
     try:
         return signals_metrics(s, config)
     except InputError as exc:

@@ -23,6 +23,7 @@ import zipfile
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Final
@@ -316,36 +317,61 @@ class TableStudySource(StudySource):
 
     def trials(self) -> Iterator[LoadedTrial]:
         for t in self._trials:
-            session = self._sessions[t["session_id"]]
-            order = list(_json(session["condition_order"]) or [])
-            slot = int(t["slot"])
-            condition = str(t["condition_name"])
-            rep = order[: slot + 1].count(condition) if slot < len(order) else None
-            sha = t.get("model_sha256")
-            source = self._arm.get(int(t["id"])) or _simulated_labels(t.get("notes"))
-            if source is None and sha:
-                source = "model"
-            meta = TrialMeta(
-                participant=self._code[t["session_id"]],
-                session=int(t["session_id"]),
-                condition=condition,
-                slot=slot + 1,
-                attempt=int(t["attempt"]),
-                status=str(t["status"]),
-                trial_id=int(t["id"]),
-                rep=rep or None,
-                invalid=bool(t.get("invalid")),
-                invalid_reason=t.get("invalid_reason"),
-                subtask_source=source,
-                model_sha256=sha,
-                simulated=bool(t.get("simulated")),
-                n_gaps=int(t.get("n_gaps") or 0),
-            )
+            meta = trial_meta(t, self._sessions[t["session_id"]], self._code, self._arm)
             records = self._records(int(t["id"])) if t.get("n_samples") else None
             yield LoadedTrial(meta, records, self._onsets.get(int(t["id"])))
 
 
-def _onsets_from_label_rows(rows: list[dict[str, Any]]) -> dict[int, dict[str, Onset]]:
+def trial_meta(
+    t: dict[str, Any],
+    session: dict[str, Any],
+    codes: dict[int, str],
+    arm_sources: dict[int, str],
+) -> TrialMeta:
+    """TrialMeta of an export `trials` row: its session row, participant codes by session
+    id, and the subtask sources the arm commands named (by trial id)."""
+    order = list(_json(session["condition_order"]) or [])
+    slot = int(t["slot"])
+    condition = str(t["condition_name"])
+    rep = order[: slot + 1].count(condition) if slot < len(order) else 0
+    sha = t.get("model_sha256")
+    source = arm_sources.get(int(t["id"])) or _simulated_labels(t.get("notes"))
+    if source is None and sha:
+        source = "model"
+    return TrialMeta(
+        participant=codes.get(t["session_id"], str(session.get("participant_id"))),
+        session=int(t["session_id"]),
+        condition=condition,
+        slot=slot + 1,
+        attempt=int(t["attempt"]),
+        status=str(t["status"]),
+        trial_id=int(t["id"]),
+        rep=rep or None,
+        invalid=bool(t.get("invalid")),
+        invalid_reason=t.get("invalid_reason"),
+        subtask_source=source,
+        model_sha256=sha,
+        simulated=bool(t.get("simulated")),
+        n_gaps=int(t.get("n_gaps") or 0),
+    )
+
+
+def trial_metas(tables: dict[str, list[dict[str, Any]]]) -> dict[int, TrialMeta]:
+    """TrialMeta of every trial in the export-style tables, by trial id (any protocol)."""
+    sessions = {s["id"]: s for s in tables["sessions"]}
+    people = {p["id"]: p["code"] for p in tables["participants"]}
+    codes = {
+        sid: people.get(s["participant_id"], str(s["participant_id"]))
+        for sid, s in sessions.items()
+    }
+    arm = _arm_sources(tables.get("events", []))
+    return {
+        int(t["id"]): trial_meta(t, sessions[t["session_id"]], codes, arm) for t in tables["trials"]
+    }
+
+
+def best_onsets(rows: list[dict[str, Any]]) -> dict[int, dict[str, Onset]]:
+    """Trial id -> {"driving", "contact": Onset} of the labels marked `best`."""
     out: dict[int, dict[str, Onset]] = {}
     for r in rows:
         if not r.get("best"):
@@ -373,7 +399,7 @@ ENTITY_TABLES: Final = (
 )
 
 
-def database_tables(db: Any, protocol: int | str | None = None) -> dict[str, list[dict[str, Any]]]:
+def database_tables(db: Any) -> dict[str, list[dict[str, Any]]]:
     """The export's entity rows read from a station database session (labels with `best`)."""
     from sqlalchemy import select
 
@@ -442,7 +468,7 @@ class DatabaseSource(TableStudySource):
             tables,
             lambda trial_id: load_samples(self.db, trial_id),
             protocol,
-            _onsets_from_label_rows(tables["labels"]),
+            best_onsets(tables["labels"]),
         )
 
     def close(self) -> None:
@@ -518,6 +544,21 @@ def _export_manifest(folder: Path) -> dict[str, Any] | None:
     return manifest if manifest.get("format") == "phrilab-export" else None
 
 
+def _csv_types(name: str) -> dict[str, Any]:
+    """Column types of an export's CSV table from its layout (inference from the first block
+    can guess int for a float column); times and JSON stay text."""
+    import pyarrow as pa
+
+    from server.export import Kind, table_columns
+
+    types = {Kind.INT: pa.int64(), Kind.FLOAT: pa.float64(), Kind.BOOL: pa.bool_()}
+    try:
+        cols = table_columns(name)
+    except KeyError:
+        return {}
+    return {c.name: types.get(c.kind, pa.string()) for c in cols}
+
+
 def read_export_table(folder: Path, name: str, columns: list[str] | None = None) -> Any:
     """One table of a csv or parquet export folder as a pyarrow Table."""
     pq_path, csv_path = folder / f"{name}.parquet", folder / f"{name}.csv"
@@ -528,7 +569,9 @@ def read_export_table(folder: Path, name: str, columns: list[str] | None = None)
     if csv_path.is_file():
         import pyarrow.csv as pcsv
 
-        convert = pcsv.ConvertOptions(include_columns=columns, strings_can_be_null=True)
+        convert = pcsv.ConvertOptions(
+            include_columns=columns, strings_can_be_null=True, column_types=_csv_types(name)
+        )
         return pcsv.read_csv(csv_path, convert_options=convert)
     raise InputError(f"{folder}: the export has no {name} table ({name}.csv or {name}.parquet)")
 
@@ -558,7 +601,7 @@ class ExportFolderSource(TableStudySource):
             tables,
             index.records,
             protocol,
-            _onsets_from_label_rows(tables["labels"]),
+            best_onsets(tables["labels"]),
         )
 
     def close(self) -> None:
@@ -599,7 +642,7 @@ class ExportSqliteSource(TableStudySource):
             tables,
             index.records,
             protocol,
-            _onsets_from_label_rows(tables["labels"]),
+            best_onsets(tables["labels"]),
         )
 
 
@@ -682,8 +725,103 @@ __all__ = [
     "StudyContext",
     "StudySource",
     "TableStudySource",
+    "best_onsets",
     "database_tables",
+    "exported_trial",
     "open_source",
     "read_export_table",
     "records_from_columns",
+    "trial_meta",
+    "trial_metas",
 ]
+
+
+# ---------------------------------------------------------------------------- one exported trial
+
+EXPORT_SAMPLE_COLUMNS: Final = ("trial_id", "t_s", "v_mps", "f_h_n", "f_int_n")
+"""Columns that mark a file as an export's samples table (beside the record fields)."""
+
+
+def _samples_file(path: Path) -> Path:
+    if path.is_dir():
+        for name in ("samples.parquet", "samples.csv"):
+            if (path / name).is_file():
+                return path / name
+        raise InputError(f"{path}: no samples.csv or samples.parquet in the folder")
+    return path
+
+
+def _pick_trial(ids: list[int], trial: int | None, path: Path) -> int:
+    if not ids:
+        raise InputError(f"{path}: the samples table is empty")
+    if trial is None:
+        if len(ids) > 1:
+            shown = ", ".join(map(str, ids[:12])) + (" ..." if len(ids) > 12 else "")
+            raise InputError(f"{path}: holds trials {shown}: choose one with --trial ID")
+        return ids[0]
+    if trial not in ids:
+        raise InputError(f"{path}: no samples of trial {trial} (trial_id column)")
+    return trial
+
+
+def exported_trial(
+    path: str | Path, trial: int | None = None
+) -> tuple[np.ndarray, dict[str, Onset] | None, int]:
+    """One trial of an export's samples (samples.csv / samples.parquet, or the export folder):
+    its records (RECORD_DTYPE; analysed fields filled), the best onset labels when the export's
+    labels table is beside it, and its trial id. `trial` may be left out when the file holds
+    one trial only. Reads the file in batches: memory stays per trial."""
+    file = _samples_file(Path(path).expanduser())
+    if not file.is_file():
+        raise InputError(f"{file}: no such file")
+    wanted = ["trial_id", "controller_trial_id", *SAMPLE_FIELDS]
+    if file.suffix.lower() == ".parquet":
+        import pyarrow.parquet as pq
+
+        pf = pq.ParquetFile(file)
+        names = set(pf.schema_arrow.names)
+        missing = [c for c in EXPORT_SAMPLE_COLUMNS if c not in names]
+        if missing:
+            raise InputError(f"{file}: not an export's samples (missing {', '.join(missing)})")
+        ids = np.unique(pf.read(columns=["trial_id"]).column(0).to_numpy()).tolist()
+        chosen = _pick_trial([int(i) for i in ids], trial, file)
+        table = pq.read_table(
+            file, columns=[c for c in wanted if c in names], filters=[("trial_id", "=", chosen)]
+        )
+    else:
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        import pyarrow.csv as pcsv
+
+        header = pcsv.open_csv(file).schema.names
+        missing = [c for c in EXPORT_SAMPLE_COLUMNS if c not in header]
+        if missing:
+            raise InputError(f"{file}: not an export's samples (missing {', '.join(missing)})")
+        keep = [c for c in wanted if c in header]
+        types = {c: t for c, t in _csv_types("samples").items() if c in keep}
+        seen: list[int] = []
+        batches = []
+        convert = pcsv.ConvertOptions(include_columns=keep, column_types=types)
+        reader = pcsv.open_csv(file, convert_options=convert)
+        for batch in reader:
+            ids_here = np.unique(batch.column("trial_id").to_numpy()).tolist()
+            seen.extend(i for i in ids_here if i not in seen)
+            target = trial if trial is not None else seen[0]
+            mask = pc.equal(batch.column("trial_id"), target)
+            batches.append(batch.filter(mask))
+        chosen = _pick_trial([int(i) for i in seen], trial, file)
+        table = pa.Table.from_batches(batches) if batches else None
+        if table is None:
+            raise InputError(f"{file}: the samples table is empty")
+    columns = {n: table.column(n).to_numpy() for n in table.column_names}
+    columns.pop("trial_id", None)
+    records = records_from_columns(columns)
+    order = np.argsort(records["seq"], kind="stable")
+    onsets = None
+    if _export_manifest(file.parent) is not None:
+        try:
+            labels = _rows(read_export_table(file.parent, "labels"))
+        except InputError:
+            labels = []
+        onsets = best_onsets([r for r in labels if r.get("trial_id") == chosen]).get(chosen)
+    return records[order], onsets, chosen

@@ -12,6 +12,11 @@ Formats (layouts and every column in docs/export.md):
 - `csv`, `parquet`: a folder with one file per table, one long `samples` file and
   `manifest.json` (counts, versions and the SHA-256 of every file).
 
+Every format also holds `trial_table` (one row per trial attempt: whether it counts, why not,
+and the paper's metrics, as `phrilab analyze` writes them: analysis.trials) and a data
+dictionary (`dictionary.csv`, a `dictionary` table in SQLite; Parquet fields also carry their
+unit and meaning as metadata: server.dictionary). Samples carry `t_since_arm_s`.
+
 Everything is processed trial by trial (samples are decoded chunk by chunk and written
 straight out), so memory stays bounded whatever the study's size. The whole export reads one
 database snapshot. Outputs are built under a temporary name and linked or renamed into place:
@@ -54,6 +59,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Session
 
+from analysis.trials import TRIAL_COLUMNS, evaluate_trial, mark_superseded
 from controller import __version__
 from controller import subtask as subtasks
 from controller.errors import InputError
@@ -71,10 +77,12 @@ from server.models import (
     UTCDateTime,
     best_labels,
 )
+from server.dictionary import describe, dictionary_rows
 from server.samples import iter_samples
 
-FORMAT_VERSION: Final = 1
-"""Version of the export layout (tables, columns, manifest keys); bumped when they change."""
+FORMAT_VERSION: Final = 2
+"""Version of the export layout (tables, columns, manifest keys); bumped when they change.
+2: trial_table, dictionary and samples.t_since_arm_s added (nothing renamed or removed)."""
 
 CHUNK_BYTES: Final = 1 << 20
 """Piece size when streaming an export, bytes."""
@@ -142,6 +150,9 @@ EXPORT_NAME: Final = {table.name: name for name, table in SOURCES.items()}
 
 LOOKUP_TABLES: Final = ("subtasks", "phases", "safety_flags")
 
+DERIVED_TABLES: Final = ("trial_table", "dictionary")
+"""Tables computed from the others: the trial table (analysis.trials) and the dictionary."""
+
 SAMPLE_RENAMES: Final = {"trial_id": "controller_trial_id"}
 """Record fields renamed in `samples` (its `trial_id` is the database trial's id)."""
 
@@ -188,17 +199,30 @@ def table_columns(name: str) -> tuple[Column, ...]:
         return SAMPLE_COLUMNS
     if name == "manifest":
         return (Column("key", Kind.TEXT, primary_key=True), Column("value", Kind.TEXT))
+    if name == "trial_table":
+        kinds = {"int": Kind.INT, "float": Kind.FLOAT, "bool": Kind.BOOL, "text": Kind.TEXT}
+        return tuple(
+            Column(c.name, kinds[c.kind], "trials" if c.name == "trial_id" else None)
+            for c in TRIAL_COLUMNS
+        )
+    if name == "dictionary":
+        return tuple(Column(n, Kind.TEXT) for n in ("table", "column", "unit", "meaning"))
     raise KeyError(name)
 
 
-SAMPLE_COLUMNS: Final = (Column("trial_id", Kind.INT, "trials"),) + tuple(
-    Column(
-        SAMPLE_RENAMES.get(n, n),
-        Kind.FLOAT if RECORD_DTYPE.fields[n][0].kind == "f" else Kind.INT,  # type: ignore[index]
+SAMPLE_COLUMNS: Final = (
+    (Column("trial_id", Kind.INT, "trials"),)
+    + tuple(
+        Column(
+            SAMPLE_RENAMES.get(n, n),
+            Kind.FLOAT if RECORD_DTYPE.fields[n][0].kind == "f" else Kind.INT,  # type: ignore[index]
+        )
+        for n in RECORD_DTYPE.names or ()
     )
-    for n in RECORD_DTYPE.names or ()
+    + (Column("t_since_arm_s", Kind.FLOAT),)
 )
-"""`samples`: the database trial id, then every `controller.wire.RECORD_DTYPE` field."""
+"""`samples`: the database trial id, every `controller.wire.RECORD_DTYPE` field, then
+`t_since_arm_s` (t_s minus the t_s of the trial's first record: time since it was armed)."""
 
 
 def lookup_rows(name: str) -> list[tuple[int, str]]:
@@ -336,7 +360,7 @@ class _Sink(ABC):
     def table(self, name: str, columns: Sequence[Column], rows: Iterable[Sequence[Any]]) -> int: ...
 
     @abstractmethod
-    def samples(self, trial_id: int, records: np.ndarray) -> int: ...
+    def samples(self, trial_id: int, records: np.ndarray, t_since_arm_s: np.ndarray) -> int: ...
 
     @abstractmethod
     def finish(self, manifest: dict[str, Any]) -> None: ...
@@ -411,13 +435,14 @@ class _SqliteSink(_Sink):
             return lambda v: None if v is None else _json_text(v)
         return keep
 
-    def samples(self, trial_id: int, records: np.ndarray) -> int:
+    def samples(self, trial_id: int, records: np.ndarray, t_since_arm_s: np.ndarray) -> int:
         if not self._samples_insert:
             self._create("samples", SAMPLE_COLUMNS)
             marks = ", ".join("?" * (len(SAMPLE_COLUMNS) - 1))
             self._samples_insert = f"INSERT INTO samples VALUES ({{trial_id}}, {marks})"
         # The trial id is an int from the database, so formatting it into the SQL is safe.
-        self.con.executemany(self._samples_insert.format(trial_id=int(trial_id)), records.tolist())
+        rows = [(*r, t) for r, t in zip(records.tolist(), t_since_arm_s.tolist(), strict=True)]
+        self.con.executemany(self._samples_insert.format(trial_id=int(trial_id)), rows)
         return len(records)
 
     def finish(self, manifest: dict[str, Any]) -> None:
@@ -477,13 +502,22 @@ class _ArrowSink(_Sink):
         self._samples_writer: Any = None
         self._pending: list[Any] = []
         self._pending_rows = 0
-        fields = [(c.name, self._sample_type(c.name)) for c in SAMPLE_COLUMNS]
+        fields = [self._field("samples", c.name, self._sample_type(c.name)) for c in SAMPLE_COLUMNS]
         self.samples_schema = pa.schema(fields)
+
+    def _field(self, table: str, name: str, type_: Any) -> Any:
+        """A field; Parquet fields carry the dictionary's unit and meaning as metadata."""
+        if self.fmt is ExportFormat.CSV:
+            return self.pa.field(name, type_)
+        unit, meaning = describe(table, name)
+        return self.pa.field(name, type_, metadata={"unit": unit, "meaning": meaning})
 
     def _sample_type(self, name: str) -> Any:
         pa = self.pa
         if name == "trial_id":
             return pa.int64()
+        if name == "t_since_arm_s":
+            return pa.float64()
         source = {v: k for k, v in SAMPLE_RENAMES.items()}.get(name, name)
         dtype = RECORD_DTYPE.fields[source][0]  # type: ignore[index]
         if dtype == np.dtype("<u8"):
@@ -502,8 +536,10 @@ class _ArrowSink(_Sink):
         }[kind]
 
     def _open(self, name: str, schema: Any) -> Any:
-        path = self.folder / (name + self.suffix)
-        if self.fmt is ExportFormat.CSV:
+        # The dictionary is CSV in both formats: the one file to read first, with any tool.
+        as_csv = self.fmt is ExportFormat.CSV or name == "dictionary"
+        path = self.folder / (name + (".csv" if as_csv else self.suffix))
+        if as_csv:
             import pyarrow.csv as pcsv
 
             return pcsv.CSVWriter(path, schema)
@@ -513,7 +549,7 @@ class _ArrowSink(_Sink):
 
     def table(self, name: str, columns: Sequence[Column], rows: Iterable[Sequence[Any]]) -> int:
         pa = self.pa
-        schema = pa.schema([(c.name, self._arrow_type(c.kind)) for c in columns])
+        schema = pa.schema([self._field(name, c.name, self._arrow_type(c.kind)) for c in columns])
         n = 0
         writer = self._open(name, schema)
         try:
@@ -526,13 +562,13 @@ class _ArrowSink(_Sink):
                     arrays.append(pa.array(values, type=schema.field(i).type))
                 writer.write_batch(pa.record_batch(arrays, schema=schema))
                 n += len(batch)
-            if n == 0 and self.fmt is ExportFormat.PARQUET:
+            if n == 0 and self.fmt is ExportFormat.PARQUET and name != "dictionary":
                 writer.write_table(schema.empty_table())  # a file readers accept, with schema
         finally:
             writer.close()
         return n
 
-    def samples(self, trial_id: int, records: np.ndarray) -> int:
+    def samples(self, trial_id: int, records: np.ndarray, t_since_arm_s: np.ndarray) -> int:
         pa = self.pa
         if self._samples_writer is None:
             self._samples_writer = self._open("samples", self.samples_schema)
@@ -542,6 +578,7 @@ class _ArrowSink(_Sink):
             if column.dtype == np.dtype("<u8"):
                 column = column.astype(np.int64)
             arrays.append(pa.array(column))
+        arrays.append(pa.array(np.asarray(t_since_arm_s, dtype=np.float64)))
         batch = pa.record_batch(arrays, schema=self.samples_schema)
         if self.fmt is ExportFormat.CSV:
             self._samples_writer.write_batch(batch)
@@ -667,6 +704,14 @@ def export_database(
         raise
 
 
+def _trial_inputs(db: Session) -> tuple[dict[int, Any], dict[int, Any]]:
+    """Every trial's TrialMeta and best onset labels (analysis.studysource), by trial id."""
+    from analysis.studysource import best_onsets, database_tables, trial_metas
+
+    tables = database_tables(db)
+    return trial_metas(tables), best_onsets(tables["labels"])
+
+
 def _write_all(
     db: Session,
     sink: _Sink,
@@ -683,11 +728,33 @@ def _write_all(
     for name in LOOKUP_TABLES:
         counts[name] = sink.table(name, table_columns(name), lookup_rows(name))
     counts["samples"] = 0
+    metas, onsets = _trial_inputs(db)
+    results = []
     for i, trial_id in enumerate(trial_ids, start=1):
+        parts = []
         for records in iter_samples(db, trial_id):
-            counts["samples"] += sink.samples(trial_id, records)
+            t0 = parts[0]["t_s"][0] if parts else records["t_s"][0]
+            counts["samples"] += sink.samples(trial_id, records, records["t_s"] - t0)
+            parts.append(records)
+        whole = np.concatenate(parts) if parts else None
+        result = evaluate_trial(metas[trial_id], whole, onsets.get(trial_id))
+        result.records = result.signals = None  # keep the row only: memory stays per trial
+        results.append(result)
         if progress is not None:
             progress(i, len(trial_ids))
+    counts["trial_table"] = sink.table(
+        "trial_table",
+        table_columns("trial_table"),
+        ([r.row[c.name] for c in TRIAL_COLUMNS] for r in mark_superseded(results)),
+    )
+    columns = {
+        name: [c.name for c in table_columns(name)]
+        for name in (*SOURCES, *LOOKUP_TABLES, "samples", *DERIVED_TABLES)
+    }
+    if fmt is ExportFormat.SQLITE:
+        columns["manifest"] = [c.name for c in table_columns("manifest")]
+    described = dictionary_rows(columns)
+    counts["dictionary"] = sink.table("dictionary", table_columns("dictionary"), described)
     manifest: dict[str, Any] = {
         "format": "phrilab-export",
         "format_version": FORMAT_VERSION,
@@ -698,10 +765,7 @@ def _write_all(
         "database": db.get_bind().dialect.name,
         "sessions": scope.ids,
         "counts": counts,
-        "columns": {
-            name: [c.name for c in table_columns(name)]
-            for name in (*SOURCES, *LOOKUP_TABLES, "samples")
-        },
+        "columns": columns,
     }
     sink.finish(manifest)
     return manifest

@@ -2,9 +2,14 @@
 
     phrilab metrics --input trial.csv --json
     phrilab metrics --input trial.csv --window boxcar
+    phrilab metrics --input studies/testing/trials/P01-01-C2.phtrial
+    phrilab metrics --input exports/study-csv/samples.csv --trial 5      # or samples.parquet,
+    phrilab metrics --input exports/study-parquet --trial 5              # or the export folder
 
 CSV: a header row with columns t (s), v (m/s), f_h (N), f_int (N), label (idle, driving,
-contact); other columns are ignored. Definitions and choices: docs/metrics.md.
+contact); other columns are ignored. An export's samples (CSV or Parquet) hold many trials:
+--trial picks one by trial_id, segmented by the export's best onset labels as the trial table
+is. Definitions and choices: docs/metrics.md.
 """
 
 from __future__ import annotations
@@ -16,7 +21,15 @@ from analysis.metrics import METRIC_UNITS, PAPER, MetricsConfig, file_metrics
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--input", required=True, metavar="PATH", help="trial file (.csv)")
+    parser.add_argument(
+        "--input",
+        required=True,
+        metavar="PATH",
+        help="trial file (.csv, .phtrial), or an export's samples (.csv, .parquet, the folder)",
+    )
+    parser.add_argument(
+        "--trial", type=int, metavar="ID", help="which trial of an export's samples (trial_id)"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
         "--band",
@@ -46,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         window=args.window,
         min_contact_s=args.min_contact_s,
     )
-    values = file_metrics(args.input, config).to_dict()
+    values = file_metrics(args.input, config, trial=args.trial).to_dict()
     if args.json:
         print(json.dumps(values))
         return 0
