@@ -64,6 +64,7 @@ from controller import __version__
 from controller import subtask as subtasks
 from controller.errors import InputError
 from controller.wire import RECORD_DTYPE, SCHEMA_VERSION, SafetyFlag, TrialPhase
+from server.dictionary import describe, dictionary_rows
 from server.models import (
     ClassifierModel,
     Event,
@@ -77,7 +78,6 @@ from server.models import (
     UTCDateTime,
     best_labels,
 )
-from server.dictionary import describe, dictionary_rows
 from server.samples import iter_samples
 
 FORMAT_VERSION: Final = 2
@@ -731,7 +731,7 @@ def _write_all(
     metas, onsets = _trial_inputs(db)
     results = []
     for i, trial_id in enumerate(trial_ids, start=1):
-        parts = []
+        parts: list[np.ndarray] = []
         for records in iter_samples(db, trial_id):
             t0 = parts[0]["t_s"][0] if parts else records["t_s"][0]
             counts["samples"] += sink.samples(trial_id, records, records["t_s"] - t0)
