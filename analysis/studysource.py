@@ -23,6 +23,7 @@ import zipfile
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Final
@@ -421,9 +422,7 @@ def database_tables(db: Any) -> dict[str, list[dict[str, Any]]]:
             row = {}
             for c in cols:
                 v = getattr(obj, c.key)
-                row[c.name] = (
-                    v.value if hasattr(v, "value") and not isinstance(v, int | float) else v
-                )
+                row[c.name] = v.value if isinstance(v, Enum) else v
             out.append(row)
         return out
 
