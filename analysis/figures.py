@@ -41,6 +41,7 @@ def render(fig: Any, dpi: int = 110) -> tuple[bytes, bytes]:
     """The figure as PNG and SVG bytes (no dates in the files, so reruns give the same SVG)."""
     png, svg = io.BytesIO(), io.BytesIO()
     fig.savefig(png, format="png", dpi=dpi, metadata={"Software": None})
+    fig.set_layout_engine("none")  # the PNG's layout stands: laying out again costs seconds
     import matplotlib
 
     with matplotlib.rc_context({"svg.hashsalt": "phrilab", "svg.fonttype": "none"}):

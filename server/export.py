@@ -704,6 +704,12 @@ def export_database(
         raise
 
 
+def _in_session_order(results: list[Any]) -> list[Any]:
+    """Superseded attempts marked, rows by session, slot and attempt (as phrilab analyze)."""
+    mark_superseded(results)
+    return sorted(results, key=lambda r: (r.row["session"], r.row["slot"], r.row["attempt"]))
+
+
 def _trial_inputs(db: Session) -> tuple[dict[int, Any], dict[int, Any]]:
     """Every trial's TrialMeta and best onset labels (analysis.studysource), by trial id."""
     from analysis.studysource import best_onsets, database_tables, trial_metas
@@ -745,7 +751,7 @@ def _write_all(
     counts["trial_table"] = sink.table(
         "trial_table",
         table_columns("trial_table"),
-        ([r.row[c.name] for c in TRIAL_COLUMNS] for r in mark_superseded(results)),
+        ([r.row[c.name] for c in TRIAL_COLUMNS] for r in _in_session_order(results)),
     )
     columns = {
         name: [c.name for c in table_columns(name)]
