@@ -104,7 +104,7 @@ def test_the_json_document_has_exactly_the_issues_keys(analyzed: Any) -> None:
     assert set(doc) == {"conditions", "anova", "pairwise", "effects"}
     assert json.loads((out / "analysis.json").read_text()) == doc
     assert list(doc["conditions"]) == ["C1", "C2", "C3"]
-    for c, cell in doc["conditions"].items():
+    for cell in doc["conditions"].values():
         assert set(cell) == {"n_participants", "n_trials", "excluded", *METRIC_KEYS}
         assert cell["n_participants"] == 3 and cell["n_trials"] == 3 and cell["excluded"] == []
         for key in METRIC_KEYS:
