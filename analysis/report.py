@@ -57,13 +57,16 @@ def _p(x: float | None) -> str:
 
 
 def _pct(x: float | None) -> str:
-    return "–" if x is None else f"{x * 100:+.1f} %"
+    return "–" if x is None else f"{x * 100:+.1f} %".replace("-0.0 %", "+0.0 %")
 
 
-def _table(head: Sequence[str], rows: Iterable[Sequence[str]], left: int = 1) -> str:
-    """An HTML table; cells are already escaped; the first `left` columns align left."""
+def _table(head: Sequence[str] | None, rows: Iterable[Sequence[str]], left: int = 1) -> str:
+    """An HTML table (no header row if head is None); cells are already escaped; the first
+    `left` columns align left."""
     cls = lambda i: ' class="l"' if i < left else ""  # noqa: E731
-    out = ["<table><tr>" + "".join(f"<th{cls(i)}>{h}</th>" for i, h in enumerate(head)) + "</tr>"]
+    out = ["<table>"]
+    if head is not None:
+        out.append("<tr>" + "".join(f"<th{cls(i)}>{h}</th>" for i, h in enumerate(head)) + "</tr>")
     for r in rows:
         out.append("<tr>" + "".join(f"<td{cls(i)}>{c}</td>" for i, c in enumerate(r)) + "</tr>")
     out.append("</table>")
@@ -96,7 +99,8 @@ def main_table(a: StudyAnalysis, metrics: Sequence[tuple[str, str]]) -> str:
         cell = doc["conditions"][c]
         r = [_e(c), str(cell["n_participants"]), str(cell["n_trials"]), str(len(cell["excluded"]))]
         for key, _ in metrics:
-            r += [_mean_ci(cell[key], key), _pct(doc["effects"][key][c])]
+            change = "reference" if c == a.reference else _pct(doc["effects"][key][c])
+            r += [_mean_ci(cell[key], key), change]
         rows.append(r)
     return _table(head, rows)
 
@@ -141,7 +145,7 @@ def paper_table(a: StudyAnalysis) -> str:
                 ]
             )
     head = ["metric", "comparison", "paper", "this study", "p (Bonferroni)", "paper's statement"]
-    return _table(head, rows, left=2) + (
+    return _table(head, rows, left=6) + (
         "<p class=meta>Paper: Güler et al. 2022, 12 participants × 3 conditions × 4 repetitions, "
         "one-way repeated-measures ANOVA, p = 0.001 as the threshold. This study: the change of "
         "the population mean of participants' means; p of the paired t-test.</p>"
@@ -213,7 +217,7 @@ def report_html(a: StudyAnalysis) -> str:
         design.append(
             ["simulation", _e(", ".join(f"{k} {v}" for k, v in spec.items() if k != "conditions"))]
         )
-    parts.append(_table(["", ""], design))
+    parts.append(_table(None, design, left=2))
     parts.append(_conditions_table(a))
     parts.append("<h2>Progress</h2>")
     parts.append(

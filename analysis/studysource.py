@@ -444,34 +444,51 @@ def database_tables(db: Any) -> dict[str, list[dict[str, Any]]]:
 
 
 class DatabaseSource(TableStudySource):
-    """The station database (SQLite or PostgreSQL through server.models)."""
+    """The station database (SQLite or PostgreSQL through server.models), read in one
+    session. `DatabaseSource.from_url(url, protocol)` owns its engine and session (closed on
+    close); `DatabaseSource.from_session(db, protocol)` borrows a live session (the
+    console's), which stays open."""
 
-    def __init__(self, url: str, protocol: int | str | None) -> None:
-        from server.db import make_engine, make_sessionmaker
-        from server.migrate import require_head
+    def __init__(self, db: Any, protocol: int | str | None, shown: str, engine: Any = None) -> None:
         from server.samples import load_samples
 
-        self.engine = make_engine(url)
-        try:
-            require_head(self.engine)
-            self.db = make_sessionmaker(self.engine)()
-            tables = database_tables(self.db)
-        except BaseException:
-            self.engine.dispose()
-            raise
-        shown = self.engine.url.render_as_string(hide_password=True)
+        self.db, self.engine = db, engine
+        tables = database_tables(db)
         super().__init__(
             "station database",
             shown,
             tables,
-            lambda trial_id: load_samples(self.db, trial_id),
+            lambda trial_id: load_samples(db, trial_id),
             protocol,
             best_onsets(tables["labels"]),
         )
 
+    @classmethod
+    def from_url(cls, url: str, protocol: int | str | None = None) -> DatabaseSource:
+        from server.db import make_engine, make_sessionmaker
+        from server.migrate import require_head
+
+        engine = make_engine(url)
+        db = None
+        try:
+            require_head(engine)
+            db = make_sessionmaker(engine)()
+            return cls(db, protocol, engine.url.render_as_string(hide_password=True), engine)
+        except BaseException:
+            if db is not None:
+                db.close()
+            engine.dispose()
+            raise
+
+    @classmethod
+    def from_session(cls, db: Any, protocol: int | str | None = None) -> DatabaseSource:
+        shown = db.get_bind().url.render_as_string(hide_password=True)
+        return cls(db, protocol, shown)
+
     def close(self) -> None:
-        self.db.close()
-        self.engine.dispose()
+        if self.engine is not None:
+            self.db.close()
+            self.engine.dispose()
 
 
 # ---------------------------------------------------------------------------- exports
@@ -681,7 +698,7 @@ def open_source(source: str | Path, protocol: int | str | None = None) -> StudyS
     zip, or a sqlite export file), a station database file, or a database URL."""
     text = str(source)
     if "://" in text:
-        return DatabaseSource(text, protocol)
+        return DatabaseSource.from_url(text, protocol)
     path = Path(text).expanduser()
     if path.is_dir():
         if (path / "study.json").is_file():
@@ -710,7 +727,7 @@ def open_source(source: str | Path, protocol: int | str | None = None) -> StudyS
     if "sample_chunks" in names:
         from server.settings import sqlite_url
 
-        return DatabaseSource(sqlite_url(path), protocol)
+        return DatabaseSource.from_url(sqlite_url(path), protocol)
     raise InputError(f"{path}: a SQLite file, but neither a phrilab database nor an export")
 
 

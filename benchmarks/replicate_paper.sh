@@ -12,6 +12,10 @@
 # 4. evaluate the MLP on it                                        -> OUT/eval-mlp.json
 # 5. the rules baseline: offline on the same trials, and in the loop of its own testing
 #    study (for the effects)                                       -> OUT/eval-rules*.json
+# 6. the paper's statistics and figures of the testing study with the MLP in the loop, and
+#    of the one with ground-truth labels (report.html: the paper's table beside this one)
+#                                                                  -> OUT/analysis-mlp/,
+#                                                                     OUT/analysis-oracle/
 # Timings of every step go to OUT/timings.txt.
 set -euo pipefail
 OUT="${1:-/tmp/phrilab-replication}"
@@ -64,4 +68,9 @@ step evaluate-rules \
 "$PHRILAB" label --data "$OUT/testing-mlp" > "$OUT/labels-testing.txt"
 "$PHRILAB" label --data "$OUT/training" > "$OUT/labels-training.txt"
 "$PHRILAB" bench infer --model "$OUT/model.phm" --json > "$OUT/bench-infer.json"
-echo "results in $OUT"
+[ -e "$OUT/analysis-oracle" ] || step analyze-testing-oracle \
+    "$PHRILAB" analyze "$OUT/testing-oracle" --out "$OUT/analysis-oracle" --json \
+    > "$OUT/analysis-oracle.json"
+[ -e "$OUT/analysis-mlp" ] || step analyze-testing-mlp \
+    "$PHRILAB" analyze "$OUT/testing-mlp" --out "$OUT/analysis-mlp" | tee "$OUT/analysis-mlp.txt"
+echo "results in $OUT; the study report: $OUT/analysis-mlp/report.html"

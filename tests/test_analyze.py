@@ -20,9 +20,11 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 from study_fixtures import tiny_study
 
-from analysis.analyze import OUTPUT_TABLES, analyze_study
+from analysis.analyze import OUTPUT_TABLES, analyze_source, analyze_study
 from analysis.metrics import METRIC_KEYS, METRIC_UNITS
+from analysis.studysource import DatabaseSource
 from analysis.trials import TRIAL_COLUMN_NAMES
+from controller.errors import InputError
 from controller.wire import TrialPhase
 from phrilab.cli import main
 from server.export import export_database, stream_export
@@ -357,13 +359,33 @@ def test_every_source_of_one_study_gives_the_same_analysis(
     assert "choose one with --trial" in capsys.readouterr().err
 
 
-def test_without_c1_effects_are_against_the_first_condition(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def without_c1(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from analysis.study import preset, simulate_study, write_study
 
     spec = preset("paper-testing", participants=2, reps=1, conditions=("C3", "C2"), profile="fast")
-    study = write_study(simulate_study(spec, jobs=1), tmp_path / "c3c2")
-    a = analyze_study(study, figures=False)
-    assert a.reference == "C3"
+    return write_study(simulate_study(spec, jobs=1), tmp_path_factory.mktemp("c3c2") / "study")
+
+
+def test_several_protocols_need_a_choice_and_effects_without_c1_use_the_first(
+    engine: Engine, tiny: Path, without_c1: Path
+) -> None:
+    first, second = import_study(engine, tiny), import_study(engine, without_c1)
+    url = engine.url.render_as_string(hide_password=False)
+    with pytest.raises(InputError, match="several protocols have sessions, choose one") as err:
+        analyze_study(url, figures=False)
+    assert first.protocol_name in str(err.value) and second.protocol_name in str(err.value)
+    with pytest.raises(InputError, match="no protocol 'nope'"):
+        analyze_study(url, protocol="nope", figures=False)
+    a = analyze_study(url, protocol=second.protocol_name, figures=False)
+    assert a.reference == "C3" and a.context.protocol_id == second.protocol_id
     assert any("no condition C1" in n and "C3" in n for n in a.notes)
     assert a.document["effects"]["effort_driving_j"]["C3"] == 0.0
     assert list(a.document["conditions"]) == ["C3", "C2"]
+    # The console's way in: a live session, borrowed and left open.
+    with Session(engine) as db:
+        with DatabaseSource.from_session(db, protocol=first.protocol_id) as src:
+            b = analyze_source(src, figures=False)
+        assert db.is_active
+    assert b.document == analyze_study(url, protocol=str(first.protocol_id), figures=False).document
+    assert [p["participant"] for p in b.progress] == first.participant_codes
