@@ -7,6 +7,7 @@ study without C1."""
 from __future__ import annotations
 
 import csv
+import html
 import json
 import zipfile
 from pathlib import Path
@@ -22,6 +23,7 @@ from study_fixtures import tiny_study
 
 from analysis.analyze import OUTPUT_TABLES, analyze_source, analyze_study
 from analysis.metrics import METRIC_KEYS, METRIC_UNITS
+from analysis.report import report_html
 from analysis.studysource import DatabaseSource
 from analysis.trials import TRIAL_COLUMN_NAMES
 from controller.errors import InputError
@@ -314,6 +316,9 @@ def test_exclusions_have_reasons_and_dropped_participants_are_named(
     assert "P01 (no valid trial in C1)" in dropped and "P02 (no valid trial in C2)" in dropped
     assert any(n.startswith("no ANOVA: 0 participant(s)") for n in a.notes)
     assert doc["effects"]["effort_driving_j"]["C1"] == 0.0
+    page = report_html(a)  # the report names the excluded attempts and the dropped people
+    for text in ("marked invalid: participant sneezed", "superseded by attempt 2", dropped):
+        assert html.escape(text) in page
 
 
 def test_every_source_of_one_study_gives_the_same_analysis(

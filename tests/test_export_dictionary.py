@@ -97,13 +97,16 @@ def test_sqlite_export_has_the_trial_table_and_the_dictionary(
             cols = [r[1] for r in con.execute(f'PRAGMA table_info("{name}")')]
             assert {(name, c) for c in cols} <= {(r[0], r[1]) for r in rows}, name
         valid = con.execute("SELECT count(*) FROM trial_table WHERE valid = 1").fetchone()[0]
-        t0 = con.execute(
-            "SELECT min(t_since_arm_s), max(abs(t_s - t_since_arm_s - "
-            "(SELECT min(t_s) FROM samples s2 WHERE s2.trial_id = samples.trial_id))) FROM samples"
-        ).fetchone()
+        samples = np.array(
+            con.execute(
+                "SELECT trial_id, t_s, t_since_arm_s FROM samples ORDER BY trial_id, seq"
+            ).fetchall()
+        )
     finally:
         con.close()
     assert valid == 4
-    assert t0 == (0.0, 0.0)
+    for tid in np.unique(samples[:, 0]):
+        t, since = samples[samples[:, 0] == tid, 1], samples[samples[:, 0] == tid, 2]
+        np.testing.assert_array_equal(since, t - t[0])
     side = json.loads(sidecar_path(result.path).read_text())
     assert side["counts"]["dictionary"] == len(rows)
