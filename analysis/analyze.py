@@ -50,6 +50,7 @@ from analysis.statistics import (
 )
 from analysis.studysource import StudyContext, StudySource, open_source
 from analysis.trials import (
+    PENDING,
     TRIAL_COLUMNS,
     Column,
     TrialResult,
@@ -642,9 +643,12 @@ def analyze_source(
             f"no ANOVA: {len(complete)} participant(s) have a valid trial in every condition "
             "(2 needed)"
         )
-    n_excluded = sum(not r["valid"] for r in rows)
+    n_excluded = len(excluded(rows))
     if n_excluded:
         notes.append(f"{n_excluded} of {len(rows)} attempts excluded (reasons in the table)")
+    n_pending = sum(r["status"] == PENDING for r in rows)
+    if n_pending:
+        notes.append(f"{n_pending} attempts not run yet (pending): the study is in progress")
     prog, balance = _progress(context, rows)
     analysis = StudyAnalysis(
         context=context,
@@ -785,7 +789,9 @@ def write_analysis(analysis: StudyAnalysis, out: str | Path) -> list[Path]:
         pcsv.write_csv(
             arrow_table(dictionary_rows(OUTPUT_TABLES), DICTIONARY_COLUMNS), tmp / "dictionary.csv"
         )
-        (tmp / "analysis.json").write_text(json.dumps(analysis.document, indent=1) + "\n")
+        (tmp / "analysis.json").write_text(
+            json.dumps(analysis.document, indent=1, allow_nan=False) + "\n"
+        )
         (tmp / "provenance.json").write_text(
             json.dumps(analysis.provenance(), indent=1, default=str) + "\n"
         )

@@ -45,6 +45,8 @@ sums make 0.548 come out as 0.5480000000000004); the importer and Review use the
 
 COMPLETED: Final = "completed"
 """Trial status of a trial that ran to its end (the database's; a simulation's "done")."""
+PENDING: Final = "pending"
+"""Trial status of an attempt not run yet."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -317,7 +319,8 @@ def mark_superseded(results: Sequence[TrialResult]) -> list[TrialResult]:
 
 
 def excluded(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The excluded attempts as {participant, session, condition, slot, attempt, reason}."""
+    """The excluded attempts as {participant, session, condition, slot, attempt, reason};
+    attempts still pending (not run yet) are not excluded, only not there yet."""
     return [
         {
             "participant": r["participant"],
@@ -328,7 +331,7 @@ def excluded(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             "reason": r["exclusion_reason"],
         }
         for r in rows
-        if not r["valid"]
+        if not r["valid"] and r["status"] != PENDING
     ]
 
 

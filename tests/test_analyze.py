@@ -254,13 +254,14 @@ def _redo(db: Session, old: Trial, records: np.ndarray) -> Trial:
     )
     db.add(new)
     db.flush()
-    append_samples(db, new.id, records)
+    if len(records):
+        append_samples(db, new.id, records)
     return new
 
 
 def _exclusions(engine: Engine, tiny: Path) -> dict[str, int]:
-    """P01: C1 marked invalid, C2 redone (attempt 1 superseded); P02: C2 aborted, C1 redone
-    but the redo ended before the target (attempt 1 still counts)."""
+    """P01: C1 marked invalid, C2 redone (attempt 1 superseded); P02: C2 aborted and its redo
+    not run yet, C1 redone but the redo ended before the target (attempt 1 still counts)."""
     import_study(engine, tiny)
     with Session(engine) as db:
         invalid = _trial(db, "P01", "C1")
@@ -272,7 +273,10 @@ def _exclusions(engine: Engine, tiny: Path) -> dict[str, int]:
         short_of = _trial(db, "P02", "C1")
         rec = load_samples(db, short_of.id)
         early = _redo(db, short_of, rec[: np.flatnonzero(rec["phase"] >= TrialPhase.TARGET)[0]])
+        pending = _redo(db, aborted, rec[:0])
+        pending.status = TrialStatus.PENDING
         ids = {
+            "pending": pending.id,
             "invalid": invalid.id,
             "aborted": aborted.id,
             "superseded": first.id,
@@ -290,7 +294,11 @@ def test_exclusions_have_reasons_and_dropped_participants_are_named(
     ids = _exclusions(engine, tiny)
     a = analyze_study(engine.url.render_as_string(hide_password=False), figures=False)
     by_id = {r["trial_id"]: r for r in a.rows}
-    assert len(a.rows) == 6
+    assert len(a.rows) == 7
+    assert by_id[ids["pending"]]["exclusion_reason"] == (
+        "not finished (status pending); no samples recorded"
+    )
+    assert "1 attempts not run yet (pending): the study is in progress" in a.notes
     assert by_id[ids["invalid"]]["exclusion_reason"] == "marked invalid: participant sneezed"
     assert by_id[ids["aborted"]]["exclusion_reason"] == "aborted"
     assert by_id[ids["superseded"]]["exclusion_reason"] == "superseded by attempt 2"

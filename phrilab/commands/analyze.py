@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     for note in analysis.notes:
         print(f"note: {note}", file=sys.stderr)
     if args.json:
-        print(json.dumps(analysis.document))
+        print(json.dumps(analysis.document, allow_nan=False))
         return 0
     doc = analysis.document
     n_valid = sum(r["valid"] for r in analysis.rows)
