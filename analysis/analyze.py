@@ -513,7 +513,7 @@ def _figures(data: _FigureData, a: StudyAnalysis, doc: dict[str, Any]) -> dict[s
             f"Bonferroni-adjusted paired t-test has p < {SIGNIFICANCE_P:g} "
             "(paper Fig. perfmetrics).",
             fig.metric_bars_figure(
-                [(k, f"{t} [{METRIC_UNITS[k]}]") for k, t in PAPER_METRICS],
+                list(PAPER_METRICS),  # bars are ratios: no unit in the titles
                 conds,
                 bars,
                 significant,
