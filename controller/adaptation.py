@@ -62,7 +62,6 @@ class Ramp:
         self._shape: Value = xp.of(np.asarray(shape), dtype=np.int64)
         self._linear = self._all_linear()
         self._moving = False  # some row is mid-ramp
-        self.moved = True  # the value changed in the last step (callers re-check it)
 
     def _all_linear(self) -> bool:
         return bool(np.all(np.asarray(self._shape) == _LINEAR))
@@ -70,12 +69,11 @@ class Ramp:
     def step(self, target: Value) -> Value:
         xp = self.xp
         new = target != self.target
-        self.moved = self._moving
         if xp.any(new):
             self._start = xp.where(new, self.value, self._start)
             self.target = xp.where(new, target, self.target)
             self._k = xp.where(new, 0.0, self._k)
-            self._moving = self.moved = True
+            self._moving = True
         if self._moving:
             steps = self._steps
             k = xp.minimum(self._k + 1.0, steps)
@@ -96,7 +94,6 @@ class Ramp:
 
     def reset(self, rows: np.ndarray, value: np.ndarray) -> None:
         xp = self.xp
-        self.moved = True
         for r, v in zip(np.atleast_1d(rows), np.atleast_1d(value), strict=True):
             r, v = int(r), float(v)
             self.value = xp.put(self.value, r, v)
@@ -176,18 +173,12 @@ class AdaptationPolicy:
             self._distance_rows = self._is_distance.copy()
 
     def set_condition(self, row: int, condition: Condition) -> None:
-        """Row `row` runs `condition` from its next trial on."""
+        """Row `row` runs `condition` from its next trial on (`start_trial`)."""
         self._load(row, condition)
         self._publish_tables()
         for ramp in self.ramps:
             ramp.configure(row, self._duration[row] * self.rate_hz, self._shape[row])
         self._override.configure(row, self._fallback_s[row] * self.rate_hz, self._shape[row])
-        xp = self.xp
-        self.start_trial(
-            np.array([row]),
-            np.array([xp.get(self.x_start, row)]),
-            np.array([xp.get(self.x_surface, row)]),
-        )
 
     def start_trial(self, rows: np.ndarray, x_start: np.ndarray, x_surface: np.ndarray) -> None:
         """Rows begin a trial at x_start with the workpiece surface at x_surface (NaN unknown)."""
@@ -232,8 +223,3 @@ class AdaptationPolicy:
                 target = xp.where(self._distance_rows, blend, target)
             out.append(ramp.step(target))
         return out[0], out[1], out[2]
-
-    @property
-    def moved(self) -> bool:
-        """Whether any parameter changed in the last step."""
-        return any(r.moved for r in self.ramps)

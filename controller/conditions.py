@@ -24,45 +24,94 @@ import json
 import math
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, Final
 
 from controller.errors import InputError
-from controller.subtask import CONTACT, NAMES
+from controller.subtask import NAMES
 
 CONTROLLERS: Final = ("ioac", "foac")
 SCHEDULES: Final = ("fixed", "subtask", "distance")
 RAMPS: Final = ("linear", "parabolic", "minimum-jerk")
 PARAMETERS: Final = ("m", "b", "alpha")
+DEFAULT_T_W_S: Final = 0.2
+DEFAULT_RAMP: Final = "linear"
+PARAMETER_MIN: Final = 0.0
+"""m, b and alpha are all > PARAMETER_MIN (exclusive); with ALPHA_MAX, the one definition of a
+valid parameter (parse time here, and the loop's per-cycle guard on the ramp output)."""
+ALPHA_MAX: Final = 1.0
+"""alpha <= ALPHA_MAX (inclusive): 1 is the integer-order controller."""
 _FIELDS: Final = {"name", "description", "controller", "schedule", "t_w_s", "ramp", *PARAMETERS}
 _UNITS: Final = {"m": "kg s^(alpha-1)", "b": "N s/m", "alpha": ""}
+_SLOTS: Final = (
+    "name",
+    "controller",
+    "schedule",
+    "m",
+    "b",
+    "alpha",
+    "t_w_s",
+    "ramp",
+    "description",
+)
 
 
-@dataclass(frozen=True)
 class Condition:
-    """One admittance condition. Parameter tables are (idle, driving, contact) for ``subtask``
-    and ``fixed`` schedules (all three equal for ``fixed``), (start, contact) for ``distance``."""
+    """One admittance condition, validated (build it with `parse_condition`; immutable).
 
+    Parameter tables are (idle, driving, contact) for ``subtask`` and ``fixed`` schedules (all
+    three equal for ``fixed``), (start, contact) for ``distance``; m in kg s^(alpha-1), b in
+    N s/m; t_w_s the ramp time, s. `to_dict()` is its one serialisation, `parse_condition` its
+    one parse: ``parse_condition(c.to_dict()) == c``. (A plain class rather than a dataclass:
+    the wire's decoder then hands a condition field to `parse_condition`.)
+    """
+
+    __slots__ = _SLOTS
     name: str
     controller: str
     schedule: str
     m: tuple[float, ...]
     b: tuple[float, ...]
     alpha: tuple[float, ...]
-    t_w_s: float = 0.2
-    ramp: str = "linear"
-    description: str = ""
+    t_w_s: float
+    ramp: str
+    description: str
+
+    def __init__(
+        self,
+        *,
+        name: str,
+        controller: str,
+        schedule: str,
+        m: tuple[float, ...],
+        b: tuple[float, ...],
+        alpha: tuple[float, ...],
+        t_w_s: float = DEFAULT_T_W_S,
+        ramp: str = DEFAULT_RAMP,
+        description: str = "",
+    ) -> None:
+        values = (name, controller, schedule, m, b, alpha, t_w_s, ramp, description)
+        for slot, value in zip(_SLOTS, values, strict=True):
+            object.__setattr__(self, slot, value)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError(f"a Condition is immutable (cannot set {name})")
+
+    def _key(self) -> tuple[object, ...]:
+        return tuple(getattr(self, s) for s in _SLOTS)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Condition) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def __repr__(self) -> str:
+        return "Condition(" + ", ".join(f"{s}={getattr(self, s)!r}" for s in _SLOTS) + ")"
 
     def values(self, parameter: str) -> tuple[float, ...]:
         return {"m": self.m, "b": self.b, "alpha": self.alpha}[parameter]
-
-    @property
-    def stable(self) -> tuple[float, float, float]:
-        """(m, b, alpha) of the most stable setting: the Contact values, the loop's fallback."""
-        i = CONTACT if self.schedule != "distance" else 1
-        return (self.m[i], self.b[i], self.alpha[i])
 
     @property
     def initial(self) -> tuple[float, float, float]:
@@ -70,7 +119,10 @@ class Condition:
         return (self.m[0], self.b[0], self.alpha[0])
 
     def to_dict(self) -> dict[str, Any]:
-        """Canonical snapshot with every parameter spelled out (what a protocol stores)."""
+        """The canonical snapshot (what a protocol, a trial log and the status store): every
+        parameter spelled out as its schedule's table, and every field that `parse_condition`
+        would not restore by default (a fixed schedule at the default ramp omits t_w_s and
+        ramp, which it does not use)."""
         out: dict[str, Any] = {
             "name": self.name,
             "controller": self.controller,
@@ -84,7 +136,7 @@ class Condition:
                 out[p] = dict(zip(NAMES, vals, strict=True))
             else:
                 out[p] = list(vals)
-        if self.schedule == "subtask":
+        if self.schedule != "fixed" or (self.t_w_s, self.ramp) != (DEFAULT_T_W_S, DEFAULT_RAMP):
             out["t_w_s"] = self.t_w_s
             out["ramp"] = self.ramp
         if self.description:
@@ -101,20 +153,22 @@ def _number(where: str, value: Any) -> float:
     return x
 
 
-def _check_value(where: str, parameter: str, x: float, controller: str) -> None:
-    if parameter in ("m", "b") and x <= 0:
+def check_parameter(where: str, parameter: str, x: float, controller: str) -> None:
+    """InputError unless `x` is a valid value of `parameter` ("m", "b", "alpha") for the
+    controller: m, b > 0; 0 < alpha <= 1, and alpha = 1 for an ioac condition."""
+    if parameter in ("m", "b") and not x > PARAMETER_MIN:
         raise InputError(f"{where}: {parameter} must be > 0 {_UNITS[parameter]}, got {x:g}")
     if parameter == "alpha":
-        if not 0.0 < x <= 1.0:
+        if not PARAMETER_MIN < x <= ALPHA_MAX:
             raise InputError(f"{where}: alpha must be in (0, 1], got {x:g}")
-        if controller == "ioac" and x != 1.0:
+        if controller == "ioac" and x != ALPHA_MAX:
             raise InputError(f"{where}: an ioac condition needs alpha = 1, got {x:g} (use foac)")
 
 
 def _table(where: str, parameter: str, raw: Any, schedule: str, controller: str) -> tuple:
     if schedule == "fixed" or isinstance(raw, int | float) and not isinstance(raw, bool):
         x = _number(where, raw)
-        _check_value(where, parameter, x, controller)
+        check_parameter(where, parameter, x, controller)
         return (x,) * (3 if schedule != "distance" else 2)
     if schedule == "subtask":
         if not isinstance(raw, Mapping):
@@ -133,7 +187,7 @@ def _table(where: str, parameter: str, raw: Any, schedule: str, controller: str)
         keys = [f"{where}[{i}]" for i in range(2)]
         vals = tuple(_number(k, v) for k, v in zip(keys, raw, strict=True))
     for k, x in zip(keys, vals, strict=True):
-        _check_value(k, parameter, x, controller)
+        check_parameter(k, parameter, x, controller)
     return vals
 
 
@@ -162,10 +216,10 @@ def parse_condition(raw: Any, where: str = "condition") -> Condition:
                 continue
             raise InputError(f"{where}.{p}: required")
         tables[p] = _table(f"{where}.{p}", p, raw[p], schedule, controller)
-    t_w = _number(f"{where}.t_w_s", raw.get("t_w_s", 0.2))
+    t_w = _number(f"{where}.t_w_s", raw.get("t_w_s", DEFAULT_T_W_S))
     if t_w < 0:
         raise InputError(f"{where}.t_w_s: must be >= 0 s, got {t_w:g}")
-    ramp = raw.get("ramp", "linear")
+    ramp = raw.get("ramp", DEFAULT_RAMP)
     if ramp not in RAMPS:
         raise InputError(f"{where}.ramp: must be one of {', '.join(RAMPS)}")
     description = raw.get("description", "")

@@ -195,6 +195,7 @@ def test_set_condition_switches_a_row() -> None:
         }
     )
     p.set_condition(1, custom)
+    p.start_trial(np.array([1]), np.zeros(1), np.full(1, np.nan))  # its next trial
     m, b, a = _hold(p, [IDLE, IDLE], [0, 0], 1)
     assert m.tolist() == [50.0, 40.0] and b.tolist() == [400.0, 100.0]
     m, b, a = _hold(p, [CONTACT, CONTACT], [0, 0], 25)  # half of t_w = 100 ms

@@ -46,11 +46,11 @@ def test_library_holds_the_papers_conditions() -> None:
     assert lib["C2"].ramp == lib["C3"].ramp == "linear"  # the paper's linear change
 
 
-def test_stable_and_initial_settings() -> None:
+def test_initial_settings() -> None:
     lib = library()
-    assert lib["C3"].stable == (50, 400, 0.85) and lib["C3"].initial == (50, 300, 1.0)
-    assert lib["T3"].stable == (30, 2250, 1.0) and lib["T3"].initial == (69, 711, 1.0)
-    assert lib["C1"].stable == lib["C1"].initial == (50, 400, 1.0)
+    assert lib["C3"].initial == (50, 300, 1.0)
+    assert lib["T3"].initial == (69, 711, 1.0)
+    assert lib["C1"].initial == (50, 400, 1.0)
 
 
 @pytest.mark.parametrize("name", sorted(PAPER))
