@@ -241,7 +241,7 @@ def process(
     if b == 0:
         return []
     n = np.array([r.size for r in raw])
-    proc = SubtaskProcessor.for_rate(b, rate_hz, cfg.vote_s, cfg.hold_s)
+    proc = SubtaskProcessor.for_rate(b, rate_hz, cfg.settings.vote_s, cfg.settings.hold_s)
     proc.reset()
     pad = np.full((b, int(n.max())), IDLE, dtype=np.int8)
     for i, r in enumerate(raw):

@@ -131,7 +131,7 @@ class FractionalOrderAdmittance:
             changed = np.flatnonzero(alpha != self._alpha)
             if changed.size == 0:
                 return
-            alphas = alpha
+            alphas = np.asarray(alpha)
         self._k_frac = max(self._k_frac, int(changed[-1]) + 1)
         a = alphas[changed, None]
         w = np.cumprod(1.0 - (a + 1.0) / self._j, axis=1)
@@ -230,10 +230,10 @@ def step_response(
     if alpha == 1.0:
         ioac = IntegerOrderAdmittance(1, rate)
         for n in range(1, steps + 1):
-            v[n] = ioac.step(f, ma, ba)[0]
+            v[n] = np.asarray(ioac.step(f, ma, ba))[0]
     else:
         foac = FractionalOrderAdmittance(1, rate, memory_s=memory_s)
         foac.step(np.zeros(1), ma, ba, aa)  # sample 0: F_0 = 0
         for n in range(1, steps + 1):
-            v[n] = foac.step(f, ma, ba, aa)[0]
+            v[n] = np.asarray(foac.step(f, ma, ba, aa))[0]
     return t, v

@@ -1,19 +1,26 @@
 """The command channel: a local socket between the server (client) and the controller.
 
-Newline-delimited JSON (see controller.wire). A connection proves it holds the data dir's key
-without sending it: the controller sends a random nonce, the client answers with
-HMAC-SHA256(key, nonce). The key is generated per data dir (`controller.key`, mode 0600).
+Newline-delimited JSON, every message typed in controller.wire.commands. A connection proves
+it holds the data dir's key without sending it: the controller sends a random nonce, the
+client answers with HMAC-SHA256(key, nonce). The key is generated per data dir
+(`controller.key`, mode 0600).
 
     with ChannelClient(data_dir) as c:
         c.request("ping")
         c.request("arm", trial_id=7, condition={...}, target_depth_m=0.005)
+        c.call(PingRequest(id=0))               # the typed result: PingResult
+
+Failures are told apart by class, never by message: ChannelUnavailable (the controller
+cannot be reached, the channel broke, or the handshake failed: ChannelSchemaMismatch,
+ChannelKeyRefused) and CommandError (the controller answered no; one subclass per
+ErrorCode: CommandInvalid, CommandRefused, CommandBusy, CommandInternal). Both are
+ChannelErrors.
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-import json
 import os
 import secrets
 import selectors
@@ -21,18 +28,58 @@ import socket
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+import msgspec
 
 from controller.errors import InputError, PhrilabError
 from controller.realtime import demote_current_thread
-from controller.wire import MAX_MESSAGE_BYTES, SCHEMA_VERSION, Command, parse_command
+from controller.wire.commands import (
+    CHANNEL_VERSION,
+    MAX_MESSAGE_BYTES,
+    RESULTS,
+    AuthAnswer,
+    AuthReply,
+    Challenge,
+    ChannelError,
+    Command,
+    CommandBusy,
+    CommandError,
+    CommandInternal,
+    CommandInvalid,
+    CommandRefused,
+    ErrorCode,
+    ErrorReply,
+    OkReply,
+    Reply,
+    Request,
+    command_error,
+    decode_as,
+    decode_command,
+    encode,
+)
+from controller.wire.records import SCHEMA_VERSION
 
 KEY_FILE = "controller.key"
 SOCKET_FILE = "controller.sock"
+R = TypeVar("R", bound=msgspec.Struct)
 
 
-class ChannelError(PhrilabError):
-    """The controller refused a request or could not be reached."""
+class ChannelUnavailable(ChannelError):
+    """The controller cannot be reached: none listens, the channel broke, or its reply could
+    not be read."""
+
+
+class ChannelSchemaMismatch(ChannelUnavailable):
+    """The controller speaks another schema version (record layout or channel messages)."""
+
+    code = ErrorCode.SCHEMA
+
+
+class ChannelKeyRefused(ChannelUnavailable):
+    """The controller did not accept this side's proof of the channel key."""
+
+    code = ErrorCode.UNAUTHORIZED
 
 
 def key_for(data_dir: str | Path) -> bytes:
@@ -65,12 +112,30 @@ def _mac(key: bytes, nonce: bytes) -> str:
     return hmac.new(key, nonce, hashlib.sha256).hexdigest()
 
 
-Handler = Callable[[Command], dict[str, Any]]
+Handler = Callable[[Command], msgspec.Struct]
+
+_ANY: Any = msgspec.json.Decoder()
+_AUTH: Any = msgspec.json.Decoder(AuthAnswer)
+_CHALLENGE: Any = msgspec.json.Decoder(Challenge)
+_AUTH_REPLY: Any = msgspec.json.Decoder(AuthReply)
+_REPLY: Any = msgspec.json.Decoder(Reply)
+
+
+def error_reply(rid: int | None, exc: BaseException) -> ErrorReply:
+    """The error reply for what a request raised: a CommandError keeps its code; other
+    InputErrors are invalid requests, other PhrilabErrors refusals, anything else a bug."""
+    if isinstance(exc, CommandError):
+        return ErrorReply(id=rid, error=str(exc), code=exc.code)
+    if isinstance(exc, InputError):
+        return ErrorReply(id=rid, error=str(exc), code=ErrorCode.INVALID)
+    if isinstance(exc, PhrilabError):
+        return ErrorReply(id=rid, error=str(exc), code=ErrorCode.REFUSED)
+    return ErrorReply(id=rid, error=f"internal error: {exc!r}", code=ErrorCode.INTERNAL)
 
 
 class ChannelServer:
     """Serves requests in a background thread; `handler` runs there and returns the result
-    (or raises InputError/PhrilabError, which becomes the reply's error)."""
+    (or raises: a CommandError keeps its code in the reply, see `error_reply`)."""
 
     def __init__(self, data_dir: str | Path, handler: Handler) -> None:
         self.key = key_for(data_dir)
@@ -99,6 +164,9 @@ class ChannelServer:
         self._thread.start()
 
     def close(self) -> None:
+        """Stop serving, close every connection and remove the socket; safe twice."""
+        if self._stop.is_set():
+            return
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
@@ -134,10 +202,11 @@ class ChannelServer:
         nonce = secrets.token_bytes(16)
         state = {"nonce": nonce, "auth": False, "buf": b""}
         self._sel.register(conn, selectors.EVENT_READ, state)
-        self._send(conn, {"type": "challenge", "nonce": nonce.hex(), "version": SCHEMA_VERSION})
+        challenge = Challenge(nonce=nonce.hex(), version=SCHEMA_VERSION, channel=CHANNEL_VERSION)
+        self._send(conn, challenge)
 
-    def _send(self, conn: socket.socket, msg: dict[str, Any]) -> None:
-        data = json.dumps(msg, allow_nan=False).encode() + b"\n"
+    def _send(self, conn: socket.socket, msg: msgspec.Struct) -> None:
+        data = encode(msg)
         conn.setblocking(True)
         try:
             conn.sendall(data)
@@ -164,7 +233,7 @@ class ChannelServer:
             return
         state["buf"] += chunk
         if len(state["buf"]) > MAX_MESSAGE_BYTES and b"\n" not in state["buf"]:
-            self._send(conn, {"id": None, "ok": False, "error": "message too large"})
+            self._send(conn, error_reply(None, CommandInvalid("message too large")))
             self._drop(conn)
             return
         while b"\n" in state["buf"]:
@@ -174,33 +243,38 @@ class ChannelServer:
                 return
 
     def _line(self, conn: socket.socket, state: dict[str, Any], line: bytes) -> bool:
-        try:
-            msg = json.loads(line)
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            self._send(conn, {"id": None, "ok": False, "error": "malformed JSON"})
-            return state["auth"]
         if not state["auth"]:
-            good = isinstance(msg, dict) and hmac.compare_digest(
-                str(msg.get("hmac", "")), _mac(self.key, state["nonce"])
-            )
-            if not good:
-                self.rejected += 1
-                self._send(conn, {"type": "auth", "ok": False, "error": "authentication failed"})
-                return False
-            state["auth"] = True
-            self.connections += 1
-            self._send(conn, {"type": "auth", "ok": True})
-            return True
-        rid = msg.get("id") if isinstance(msg, dict) else None
+            return self._authenticate(conn, state, line)
         try:
-            cmd = parse_command(msg)
-            result = self._handler(cmd)
-            reply: dict[str, Any] = {"id": cmd.id, "ok": True, "result": result}
-        except PhrilabError as exc:
-            reply = {"id": rid, "ok": False, "error": str(exc)}
+            cmd = decode_command(line)
+        except CommandInvalid as exc:
+            self._send(conn, error_reply(exc.request_id, exc))
+            return True
+        try:
+            reply: msgspec.Struct = OkReply(id=cmd.id, result=self._handler(cmd))
         except Exception as exc:  # a handler bug must not kill the channel
-            reply = {"id": rid, "ok": False, "error": f"internal error: {exc!r}"}
+            reply = error_reply(cmd.id, exc)
         self._send(conn, reply)
+        return True
+
+    def _authenticate(self, conn: socket.socket, state: dict[str, Any], line: bytes) -> bool:
+        try:
+            answer = _AUTH.decode(line)
+        except msgspec.DecodeError:
+            answer = None
+        good = isinstance(answer, AuthAnswer) and hmac.compare_digest(
+            answer.hmac, _mac(self.key, state["nonce"])
+        )
+        if not good:
+            self.rejected += 1
+            refusal = AuthReply(
+                ok=False, error="authentication failed", code=ErrorCode.UNAUTHORIZED
+            )
+            self._send(conn, refusal)
+            return False
+        state["auth"] = True
+        self.connections += 1
+        self._send(conn, AuthReply(ok=True))
         return True
 
 
@@ -216,25 +290,46 @@ class ChannelClient:
         self._lock = threading.Lock()
 
     def connect(self) -> None:
-        key = key_for(self.data_dir)
+        """Connect and authenticate; ChannelUnavailable (or one of its subclasses) if not."""
+        try:
+            key = key_for(self.data_dir)
+        except (OSError, ValueError) as exc:  # ValueError: a key file being written
+            raise ChannelUnavailable(f"controller not reachable: no channel key ({exc})") from None
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         sock.settimeout(self.timeout_s)
         try:
             sock.connect(address_for(self.data_dir))
         except OSError as exc:
             sock.close()
-            raise ChannelError(f"controller not reachable: {exc.strerror or exc}") from None
+            raise ChannelUnavailable(f"controller not reachable: {exc.strerror or exc}") from None
         self._sock, self._buf = sock, b""
-        hello = self._recv()
-        if hello.get("version") != SCHEMA_VERSION:
+        try:
+            self._handshake(key)
+        except OSError as exc:
             self.close()
-            raise ChannelError(
-                f"controller speaks schema {hello.get('version')}, this server {SCHEMA_VERSION}"
+            raise ChannelUnavailable(f"controller channel failed: {exc}") from None
+        except BaseException:
+            self.close()
+            raise
+
+    def _handshake(self, key: bytes) -> None:
+        try:
+            hello = _CHALLENGE.decode(self._recv())
+        except msgspec.DecodeError:
+            raise ChannelUnavailable("controller sent a malformed challenge") from None
+        versions = (hello.version, hello.channel)
+        if versions != (SCHEMA_VERSION, CHANNEL_VERSION):
+            raise ChannelSchemaMismatch(
+                f"controller speaks schema {hello.version} (channel {hello.channel}), "
+                f"this side {SCHEMA_VERSION} (channel {CHANNEL_VERSION})"
             )
-        self._sendmsg({"hmac": _mac(key, bytes.fromhex(hello["nonce"]))})
-        if not self._recv().get("ok"):
-            self.close()
-            raise ChannelError("controller refused the channel key")
+        self._sendline(encode(AuthAnswer(hmac=_mac(key, bytes.fromhex(hello.nonce)))))
+        try:
+            auth = _AUTH_REPLY.decode(self._recv())
+        except msgspec.DecodeError:
+            auth = AuthReply(ok=False)
+        if not auth.ok:
+            raise ChannelKeyRefused("controller refused the channel key")
 
     def close(self) -> None:
         if self._sock is not None:
@@ -252,40 +347,67 @@ class ChannelClient:
     def connected(self) -> bool:
         return self._sock is not None
 
-    def _sendmsg(self, msg: dict[str, Any]) -> None:
+    def _sendline(self, data: bytes) -> None:
         assert self._sock is not None
-        self._sock.sendall(json.dumps(msg, allow_nan=False).encode() + b"\n")
+        self._sock.sendall(data)
 
-    def _recv(self) -> dict[str, Any]:
+    def _recv(self) -> bytes:
+        """The next line from the controller (OSError on a socket failure or timeout)."""
         assert self._sock is not None
         while b"\n" not in self._buf:
             chunk = self._sock.recv(65536)
             if not chunk:
-                raise ChannelError("controller closed the channel")
+                raise ChannelUnavailable("controller closed the channel")
             self._buf += chunk
         line, self._buf = self._buf.split(b"\n", 1)
-        msg = json.loads(line)
-        if not isinstance(msg, dict):
-            raise ChannelError("controller sent a malformed reply")
-        return msg
+        return line
+
+    def _exchange(self, data: bytes) -> Reply:
+        """Send one request line and read its reply; ChannelUnavailable on any transport or
+        decoding failure (the connection is closed then)."""
+        if self._sock is None:
+            self.connect()
+        try:
+            self._sendline(data)
+            reply: Reply = _REPLY.decode(self._recv())
+        except (OSError, msgspec.DecodeError) as exc:
+            self.close()
+            raise ChannelUnavailable(f"controller channel failed: {exc}") from None
+        except ChannelUnavailable:
+            self.close()
+            raise
+        if not reply.ok:
+            raise command_error(reply.code, reply.error or "request refused")
+        return reply
 
     def request(self, type_: str, **fields: Any) -> dict[str, Any]:
-        """Send one request; the result, or ChannelError with the controller's reason."""
+        """Send one request; its result as a dict. ChannelUnavailable, or the CommandError
+        subclass of the controller's error code with its reason."""
         with self._lock:
-            if self._sock is None:
-                self.connect()
             rid = self._next_id
             self._next_id += 1
+            msg = {"id": rid, "type": type_, **fields}
+            reply = self._exchange(encode(msg))
             try:
-                self._sendmsg({"id": rid, "type": type_, **fields})
-                reply = self._recv()
-            except (OSError, ValueError) as exc:
-                self.close()
-                raise ChannelError(f"controller channel failed: {exc}") from None
-            if not reply.get("ok"):
-                raise ChannelError(str(reply.get("error", "request refused")))
-            result = reply.get("result", {})
+                result = _ANY.decode(reply.result)
+            except msgspec.DecodeError as exc:
+                raise ChannelUnavailable(f"controller sent a malformed reply: {exc}") from None
             return result if isinstance(result, dict) else {"value": result}
+
+    def call(self, request: Request, result: type[R] | None = None) -> Any:
+        """Send a typed request (its id is replaced by the channel's); its typed result
+        (`RESULTS` of its type, or `result`). Raises as `request` does."""
+        with self._lock:
+            rid = self._next_id
+            self._next_id += 1
+            request = msgspec.structs.replace(request, id=rid)
+            kind = str(request.__struct_config__.tag)
+            reply = self._exchange(encode(request))
+            want = result or RESULTS[kind]
+            try:
+                return decode_as(reply.result, want)
+            except msgspec.DecodeError as exc:
+                raise ChannelUnavailable(f"controller sent a malformed reply: {exc}") from None
 
     def answers(self) -> bool:
         """Whether the controller answers a ping now; False on any channel failure (none
@@ -293,17 +415,32 @@ class ChannelClient:
         try:
             self.request("ping")
             return True
-        except (ChannelError, OSError, ValueError):
+        except ChannelError:
             return False
 
     def send_raw(self, data: bytes) -> dict[str, Any]:
-        """Send raw bytes (tests of the controller's validation); the reply."""
+        """Send raw bytes (tests of the controller's validation); the reply as a dict."""
         with self._lock:
             if self._sock is None:
                 self.connect()
-            assert self._sock is not None
-            self._sock.sendall(data)
-            return self._recv()
+            self._sendline(data)
+            reply = _ANY.decode(self._recv())
+            assert isinstance(reply, dict)
+            return reply
 
 
-__all__ = ["ChannelClient", "ChannelError", "ChannelServer", "InputError", "key_for"]
+__all__ = [
+    "ChannelClient",
+    "ChannelError",
+    "ChannelKeyRefused",
+    "ChannelSchemaMismatch",
+    "ChannelServer",
+    "ChannelUnavailable",
+    "CommandBusy",
+    "CommandError",
+    "CommandInternal",
+    "CommandInvalid",
+    "CommandRefused",
+    "InputError",
+    "key_for",
+]

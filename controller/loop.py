@@ -17,34 +17,47 @@ import numpy as np
 
 from controller.adaptation import AdaptationPolicy
 from controller.admittance import DEFAULT_MEMORY_S, FractionalOrderAdmittance, check_rate
-from controller.conditions import Condition
+from controller.conditions import ALPHA_MAX, PARAMETER_MIN, Condition
 from controller.errors import InputError
 from controller.processor import HOLD_S, SubtaskProcessor
 from controller.safety import Safety, SafetyLimits
 from controller.sources import Observation, SubtaskSource
 from controller.subtask import CONTACT, IDLE, N_CLASSES
 from controller.trial import TrialLifecycle, TrialSettings
-from controller.wire import SafetyFlag
-from controller.xp import Value, namespace
+from controller.wire import SafetyFlag, TrialPhase
+from controller.xp import Bits, Value, namespace
 
 _FALLBACK = int(SafetyFlag.SOURCE_FALLBACK)
 _BAD_PARAM = int(SafetyFlag.PARAMETER_INVALID)
 
 
 @dataclass(frozen=True)
-class LoopConfig:
-    rate_hz: float = 500.0
+class LoopSettings:
+    """What a station may tune in the loop (the paper's values by default)."""
+
     vote_s: float = 0.06  # voting buffer: 30 cycles at 500 Hz
     hold_s: float = HOLD_S  # secondary buffer
     memory_s: float = DEFAULT_MEMORY_S  # FOAC memory
     force_deadband_n: float = 0.3  # while Idle, |F_int| below this moves nothing (sensor bias)
+
+    def __post_init__(self) -> None:
+        for name in ("vote_s", "hold_s", "memory_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and np.isfinite(value) and value > 0):
+                raise InputError(f"loop setting {name} must be > 0 s, got {value!r}")
+        if not (np.isfinite(self.force_deadband_n) and 0.0 <= self.force_deadband_n <= 5.0):
+            raise InputError(f"force deadband must be 0-5 N, got {self.force_deadband_n!r}")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = 500.0
+    settings: LoopSettings = field(default_factory=LoopSettings)
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     trial: TrialSettings = field(default_factory=TrialSettings)
 
     def __post_init__(self) -> None:
         check_rate(self.rate_hz)
-        if not (np.isfinite(self.force_deadband_n) and 0.0 <= self.force_deadband_n <= 5.0):
-            raise InputError(f"force deadband must be 0-5 N, got {self.force_deadband_n!r}")
 
 
 class ControlLoop:
@@ -68,9 +81,11 @@ class ControlLoop:
         self.xp = xp = namespace(b, scalar)
         rate = config.rate_hz
         self.source = source
-        self.processor = SubtaskProcessor.for_rate(b, rate, config.vote_s, config.hold_s, xp)
+        tuning = config.settings
+        self._deadband_n = tuning.force_deadband_n
+        self.processor = SubtaskProcessor.for_rate(b, rate, tuning.vote_s, tuning.hold_s, xp)
         self.adaptation = AdaptationPolicy(conditions, rate, xp)
-        self.admittance = FractionalOrderAdmittance(b, rate, memory_s=config.memory_s, xp=xp)
+        self.admittance = FractionalOrderAdmittance(b, rate, memory_s=tuning.memory_s, xp=xp)
         self._foac = np.array([c.controller == "foac" for c in conditions])
         self.admittance.set_fractional(self._foac)
         self.safety = Safety(b, rate, config.limits, xp)
@@ -89,7 +104,7 @@ class ControlLoop:
         return self.source.probs
 
     @property
-    def label(self) -> Value:
+    def label(self) -> Bits:
         return self.processor.label
 
     @property
@@ -97,16 +112,20 @@ class ControlLoop:
         return self.safety.v_ref
 
     @property
-    def flags(self) -> Value:
+    def flags(self) -> Bits:
         return self.safety.flags
 
     @property
-    def phase(self) -> Value:
+    def phase(self) -> Bits:
         return self.lifecycle.phase
 
     @property
     def depth(self) -> Value:
         return self.lifecycle.depth_m
+
+    def trial_running(self, row: int = 0) -> bool:
+        """Whether the row's trial is running, homing included (TrialPhase.running)."""
+        return TrialPhase(int(self.xp.get(self.lifecycle.phase, row))).running
 
     def start_trials(
         self,
@@ -166,8 +185,13 @@ class ControlLoop:
         any_fallback = xp.any(fallback)
         adapt_label = xp.where(fallback, CONTACT, label) if any_fallback else label
         m, b, alpha = self.adaptation.step(adapt_label, obs.x_m, fallback)
-        # False for NaN too; m + b = inf would turn the admittance output into NaN
-        ok = (xp.minimum(xp.minimum(m, b), alpha) > 0) & (alpha <= 1.0) & (m + b < np.inf)
+        # Defence in depth, on the bounds conditions are parsed with; False for NaN too, and
+        # m + b = inf would turn the admittance output into NaN
+        ok = (
+            (xp.minimum(xp.minimum(m, b), alpha) > PARAMETER_MIN)
+            & (alpha <= ALPHA_MAX)
+            & (m + b < np.inf)
+        )
         all_ok = xp.all(ok)
         if not all_ok:
             m, b, alpha = (
@@ -181,7 +205,7 @@ class ControlLoop:
         # while Idle: in Driving and Contact the loop stays linear (a deadband there would hide
         # small contact oscillations and move the stability threshold, docs/stability.md).
         f = obs.f_int_n
-        d = self.config.force_deadband_n
+        d = self._deadband_n
         if d > 0:
             d = xp.where(adapt_label == IDLE, d, 0.0)
             f_adm = xp.where(xp.abs(f) > d, f - xp.copysign(d, f), 0.0)

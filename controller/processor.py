@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from controller.subtask import IDLE, N_CLASSES
-from controller.xp import VECTOR, Namespace, Value
+from controller.xp import VECTOR, Bits, Namespace, Value
 
 VOTE_CYCLES_500HZ = 30
 HOLD_S = 1.0
@@ -93,8 +93,8 @@ class SubtaskProcessor:
         self.batch = batch
         self.vote, self.hold = int(vote), int(hold)
         self._votes = _Votes(batch, self.vote, xp)
-        self.verdict: Value = xp.full(batch, IDLE, np.int8)
-        self.label: Value = xp.full(batch, IDLE, np.int8)
+        self.verdict: Bits = xp.full(batch, IDLE, np.int8)
+        self.label: Bits = xp.full(batch, IDLE, np.int8)
         self._since: Value = xp.full(batch, self.hold, np.int64)  # cycles since last change
 
     @classmethod

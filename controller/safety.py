@@ -21,7 +21,7 @@ import numpy as np
 
 from controller.errors import InputError
 from controller.wire import STOPPING_FLAGS, SafetyFlag
-from controller.xp import VECTOR, Namespace, Value
+from controller.xp import VECTOR, Bits, Namespace, Value
 
 _STOP = int(STOPPING_FLAGS)
 _VELOCITY = int(SafetyFlag.VELOCITY_LIMIT)
@@ -72,8 +72,8 @@ class Safety:
         self.limits = limits or SafetyLimits()
         self.dt = 1.0 / rate_hz
         self.batch = batch
-        self.latched: Value = xp.full(batch, 0, np.uint32)  # latched stop reasons
-        self.flags: Value = xp.full(batch, 0, np.uint32)
+        self.latched: Bits = xp.full(batch, 0, np.uint32)  # latched stop reasons (SafetyFlag)
+        self.flags: Bits = xp.full(batch, 0, np.uint32)  # this cycle's SafetyFlag bits
         self.v_ref: Value = xp.full(batch, 0.0)
         self.energy_j: Value = xp.full(batch, 0.0)
         self.reasons: list[str] = ["" for _ in range(batch)]

@@ -18,7 +18,7 @@ import numpy as np
 
 from controller.errors import InputError
 from controller.subtask import CONTACT, DRIVING, IDLE, N_CLASSES
-from controller.xp import Value
+from controller.xp import Bits, Value
 
 FEATURES = ("v_mps", "f_int_n", "f_h_n")
 """Classifier input features, in window order (paper: v, F_int, F_h)."""
@@ -34,7 +34,7 @@ class Observation:
     v_mps: Value
     f_int_n: Value
     f_h_n: Value
-    truth: Value  # int8 subtask codes, -1 unknown
+    truth: Bits  # int8 subtask codes, -1 unknown
 
 
 class SignalWindow:

@@ -1,22 +1,19 @@
-"""The loop's clock: one object owns the pacing and the timing statistics of every cycle.
+"""The loop's clock: one object owns the pacing and the timing statistics of every cycle, and
+the controller's clock the records carry.
 
 Self-paced (in-process simulation): `wait()` sleeps until the next cycle's scheduled start
 (sleeping to just before it, then spinning the last microseconds for a precise start).
 Robot-paced (the UDP peer, KUKA FRI): the robot's packets are the clock; `mark()` notes that
-a packet started the cycle. `computing()` marks when the cycle's input has arrived, and
-`done()` closes the cycle: its compute time (input -> command and record out), its start
-lateness, and whether it missed its deadline (finished after the next cycle should have
-started). Loop code never sleeps itself.
+a packet started the cycle. `computing()` marks when the cycle's input has arrived (the
+cycle's `t_s`), and `done()` closes the cycle: its compute time (input -> command and record
+out), its start lateness, and whether it missed its deadline (finished after the next cycle
+should have started). Loop code never sleeps or reads the clock itself.
 
 Cache warming: with a `warm` callback the timer wakes `warm_lead_ns` before each cycle's start
 (self-paced) or before the next packet is due (robot-paced, `prepare()`), runs the callback and
-then waits as before. A loop that sleeps most of its period comes back to caches that the rest
-of the machine (on a VM, other guests on the same core) has filled with its own data; a dry run
-of the cycle's heaviest step (the classifier on the last window, `ControlLoop.warm`) just
-before the input arrives brings its weights and code back. Measured here (one process, 500 Hz)
-it took the compute p90 from 173 us to 67 us and p99 from 211 us to 135 us (docs/architecture.md).
-The callback's own time is outside the cycle's compute time: it works on data that is already
-there, never the input. Periods under twice the lead (fast simulations) are not warmed.
+then waits as before: a dry run of the cycle's heaviest step brings back the caches the idle
+period lost (figures: docs/benchmarks.md). The callback's own time is outside the cycle's
+compute time; periods under twice the lead (fast simulations) are not warmed.
 
 Tests drive it with a fake clock (`clock_ns` and `sleep_ns` arguments).
 """
@@ -25,9 +22,10 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
+
+from controller.wire.status import TimingStats
 
 HISTORY = 4096  # cycles kept for the rolling statistics
 PHASE_TRACK_CYCLES = 16  # robot-paced: late this many cycles in a row -> follow the robot
@@ -35,26 +33,6 @@ PHASE_TRACK_CYCLES = 16  # robot-paced: late this many cycles in a row -> follow
 
 def _sleep_ns(ns: int) -> None:
     time.sleep(ns / 1e9)
-
-
-@dataclass(frozen=True)
-class TimingStats:
-    """Rolling statistics over the last `cycles` cycles (us) and totals since start."""
-
-    rate_hz: float
-    cycles: int
-    compute_p50_us: float
-    compute_p99_us: float
-    compute_max_us: float
-    lateness_p50_us: float
-    lateness_p99_us: float
-    lateness_max_us: float
-    missed: int  # since start
-    missed_fraction: float  # since start
-    total_cycles: int
-
-    def to_dict(self) -> dict[str, float | int]:
-        return dict(self.__dict__)
 
 
 class CycleTimer:
@@ -76,6 +54,7 @@ class CycleTimer:
             raise ValueError("spin and warm lead must be >= 0")
         self.period_ns = int(round(period_s * 1e9 / time_scale))
         self.rate_hz = 1.0 / period_s
+        self.time_scale = time_scale
         self._clock, self._sleep, self._spin = clock_ns, sleep_ns, spin_ns
         # A period under twice the lead (a simulation run faster than real time) leaves no
         # idle time for the caches to go cold in: no warming, no CPU spent on it.
@@ -92,6 +71,7 @@ class CycleTimer:
         self._late_min = 0  # the smallest delay among them, ns
         self._compute = np.zeros(HISTORY)
         self._late = np.zeros(HISTORY)
+        self.origin_ns = clock_ns()  # the controller clock's zero
 
     def wait(self) -> int:
         """Sleep until the next scheduled start; returns the start time (ns)."""
@@ -163,6 +143,16 @@ class CycleTimer:
     def computing(self) -> None:
         """The cycle's input has arrived: compute time counts from now (not the robot's I/O)."""
         self.compute_start_ns = self._clock()
+
+    @property
+    def t_s(self) -> float:
+        """The controller clock at this cycle's input, s since the timer was made (scaled by
+        the time scale: a simulation's time)."""
+        return (self.compute_start_ns - self.origin_ns) / 1e9 * self.time_scale
+
+    def compute_us(self) -> float:
+        """This cycle's compute time so far (since its input arrived), us."""
+        return (self._clock() - self.compute_start_ns) / 1e3
 
     def done(self) -> bool:
         """Close the cycle; True if it missed its deadline."""

@@ -19,7 +19,8 @@ from controller.errors import InputError
 from controller.subtask import CONTACT, DRIVING
 from controller.wire import PHASE as P
 from controller.wire import TrialPhase
-from controller.xp import VECTOR, Namespace, Value
+from controller.wire.commands import TARGET_DEPTH_MAX_M, TARGET_DEPTH_MIN_M
+from controller.xp import VECTOR, Bits, Namespace, Value
 
 
 @dataclass(frozen=True)
@@ -39,8 +40,11 @@ class TrialSettings:
                 raise InputError(f"trial setting {f.name} must be finite, got {value!r}")
             if f.name != "home_x_m" and value <= 0:
                 raise InputError(f"trial setting {f.name} must be > 0, got {value!r}")
-        if self.target_depth_m > 0.05:
-            raise InputError(f"target depth {self.target_depth_m} m is beyond 50 mm")
+        depth = self.target_depth_m
+        if depth > TARGET_DEPTH_MAX_M:
+            raise InputError(f"target depth {depth} m is beyond {TARGET_DEPTH_MAX_M * 1e3:g} mm")
+        if depth < TARGET_DEPTH_MIN_M:
+            raise InputError(f"target depth {depth} m is below {TARGET_DEPTH_MIN_M * 1e3:g} mm")
 
 
 _NO_LABEL = 127
@@ -66,7 +70,7 @@ class TrialLifecycle:
         self.batch = batch
         self.settings = settings or TrialSettings()
         self.dt = 1.0 / rate_hz
-        self.phase: Value = xp.full(batch, P.NONE, np.int8)
+        self.phase: Bits = xp.full(batch, P.NONE, np.int8)
         self.target_m: Value = xp.full(batch, self.settings.target_depth_m)
         self.surface_m: Value = xp.full(batch, np.nan)  # calibrated surface, NaN = detect
         self.ref_m: Value = xp.full(batch, np.nan)  # depth reference in use

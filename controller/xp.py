@@ -17,11 +17,45 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Protocol, TypeAlias, TypeVar
 
 import numpy as np
+import numpy.typing as npt
 
-Value = Any  # an array of shape (B,) (VECTOR) or a Python scalar (SCALAR)
+Value: TypeAlias = npt.NDArray[Any] | float
+"""A per-row real value: an array of shape (B,) (VECTOR) or a Python float (SCALAR; an int or
+a bool is one too)."""
+Mask: TypeAlias = npt.NDArray[Any] | bool
+"""A per-row truth value: a bool array (B,) or a Python bool."""
+Bits: TypeAlias = npt.NDArray[Any] | int
+"""Per-row integer codes or flag bits: an integer array (B,) or a Python int."""
+V = TypeVar("V", bound=Value)
+"""Whatever kind goes in comes out (where, minimum, put, ...)."""
+
+
+class Namespace(Protocol):
+    """The operations the control chain is written against, VECTOR and SCALAR alike. (The
+    two implementations are looser: numpy's functions, Python's operators.) `full` and `of`
+    make state of any kind: the attribute they are assigned to declares which."""
+
+    scalar: bool
+
+    def full(self, batch: int, value: float, dtype: npt.DTypeLike = float) -> Any: ...
+    def of(self, values: Sequence[Any] | npt.NDArray[Any], dtype: npt.DTypeLike = float) -> Any: ...
+    def isfinite(self, x: Value, /) -> Mask: ...
+    def abs(self, x: V, /) -> V: ...
+    def minimum(self, a: V, b: V, /) -> V: ...
+    def maximum(self, a: V, b: V, /) -> V: ...
+    def where(self, cond: Value, a: V, b: V, /) -> V: ...
+    def copysign(self, a: Value, b: Value, /) -> Value: ...
+    def power(self, a: Value, b: Value, /) -> Value: ...
+    def invert(self, mask: Value, /) -> Mask: ...
+    def any(self, mask: Value) -> bool: ...
+    def all(self, mask: Value) -> bool: ...
+    def rows(self, mask: Value) -> list[int]: ...
+    def get(self, values: V, row: int) -> Any: ...
+    def put(self, values: V, row: int, value: Any) -> V: ...
+    def lookup(self, table: Any, index: Value, rows: Any) -> Value: ...
 
 
 class Vector:
@@ -30,70 +64,70 @@ class Vector:
     scalar = False
 
     @staticmethod
-    def full(batch: int, value: float, dtype: Any = float) -> Value:
+    def full(batch: int, value: float, dtype: Any = float) -> Any:
         return np.full(batch, value, dtype=dtype)
 
     @staticmethod
-    def of(values: Sequence[Any], dtype: Any = float) -> Value:
+    def of(values: Sequence[Any] | npt.NDArray[Any], dtype: Any = float) -> Any:
         """The per-row values (a row's value alone, in SCALAR)."""
         return np.array(values, dtype=dtype)
 
-    isfinite = staticmethod(np.isfinite)
-    abs = staticmethod(np.abs)
-    minimum = staticmethod(np.minimum)
-    maximum = staticmethod(np.maximum)
-    where = staticmethod(np.where)
-    copysign = staticmethod(np.copysign)
-    power = staticmethod(np.power)
-    invert = staticmethod(np.logical_not)
+    isfinite: Any = staticmethod(np.isfinite)
+    abs: Any = staticmethod(np.abs)
+    minimum: Any = staticmethod(np.minimum)
+    maximum: Any = staticmethod(np.maximum)
+    where: Any = staticmethod(np.where)
+    copysign: Any = staticmethod(np.copysign)
+    power: Any = staticmethod(np.power)
+    invert: Any = staticmethod(np.logical_not)
 
     @staticmethod
-    def any(mask: Value) -> bool:
+    def any(mask: Any) -> bool:
         return bool(mask.any())
 
     @staticmethod
-    def all(mask: Value) -> bool:
+    def all(mask: Any) -> bool:
         return bool(mask.all())
 
     @staticmethod
-    def rows(mask: Value) -> list[int]:
+    def rows(mask: Any) -> list[int]:
         return [int(r) for r in np.flatnonzero(mask)]
 
     @staticmethod
-    def get(values: Value, row: int) -> Any:
+    def get(values: Any, row: int) -> Any:
         return values[row].item()
 
     @staticmethod
-    def put(values: Value, row: int, value: Any) -> Value:
+    def put(values: Any, row: int, value: Any) -> Any:
         values[row] = value
         return values
 
     @staticmethod
-    def lookup(table: Any, index: Value, rows: Any) -> Value:
+    def lookup(table: Any, index: Any, rows: Any) -> Any:
         """table (B, K) at each row's index (B,)."""
         return table[rows, index]
 
 
-class Scalar:
+class ScalarOps:
     """Python scalars for one row."""
 
     scalar = True
 
     @staticmethod
-    def full(batch: int, value: float, dtype: Any = float) -> Value:
+    def full(batch: int, value: float, dtype: Any = float) -> Any:
         if batch != 1:
             raise ValueError("scalar mode runs exactly one row")
         return _SCALAR_TYPES.get(np.dtype(dtype).kind, float)(value)
 
     @staticmethod
-    def of(values: Sequence[Any], dtype: Any = float) -> Value:
+    def of(values: Sequence[Any] | npt.NDArray[Any], dtype: Any = float) -> Any:
         if len(values) != 1:
             raise ValueError("scalar mode runs exactly one row")
         return _SCALAR_TYPES.get(np.dtype(dtype).kind, float)(values[0])
 
-    isfinite = staticmethod(math.isfinite)
-    abs = staticmethod(abs)
-    copysign = staticmethod(math.copysign)
+    isfinite: Any = staticmethod(math.isfinite)
+    abs: Any = staticmethod(abs)
+    copysign: Any = staticmethod(math.copysign)
 
     @staticmethod
     def invert(mask: Any) -> bool:
@@ -112,7 +146,7 @@ class Scalar:
         return a if cond else b
 
     @staticmethod
-    def power(a: float, b: float) -> float:
+    def power(a: Any, b: Any) -> Any:
         return float(np.power(a, b))  # numpy's pow, bit for bit the vector result
 
     @staticmethod
@@ -136,17 +170,15 @@ class Scalar:
         return value
 
     @staticmethod
-    def lookup(table: Any, index: int, rows: Any) -> Any:
+    def lookup(table: Any, index: Any, rows: Any) -> Any:
         """table (K,) at the row's index."""
         return table[index]
 
 
 _SCALAR_TYPES = {"f": float, "i": int, "u": int, "b": bool}
 
-VECTOR: Any = Vector()
-SCALAR: Any = Scalar()
-Namespace = Any
-"""Vector or Scalar: typed loosely, their operations mirror numpy's on either kind of value."""
+VECTOR: Namespace = Vector()
+SCALAR: Namespace = ScalarOps()
 
 
 def namespace(batch: int, scalar: bool) -> Namespace:

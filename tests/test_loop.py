@@ -217,7 +217,7 @@ def test_active_trial_output_is_the_admittance_output() -> None:
     """C1 (fixed IOAC m 50, b 400) under a constant 10 N: v_ref is the IOAC's, bit for bit,
     for the force past the deadband while the processed label is Idle, the whole force after."""
     loop = make_loop(["C1"], OracleSource(1))
-    band = loop.config.force_deadband_n
+    band = loop.config.settings.force_deadband_n
     ioac = IntegerOrderAdmittance(1, RATE)
     idle = []
     for _ in range(600):

@@ -239,3 +239,19 @@ def test_bad_arguments_are_refused() -> None:
         CycleTimer(0.0)
     with pytest.raises(ValueError):
         CycleTimer(0.002, warm_lead_ns=-1)
+
+
+def test_the_timer_is_the_controller_clock() -> None:
+    """t_s is the time of the cycle's input since the timer was made (scaled for a sped-up
+    simulation); compute_us counts from that input."""
+    fake = FakeClock(tick_ns=0)
+    t = timer(fake, time_scale=4.0)
+    fake.advance(3 * PERIOD_NS)
+    t.wait()
+    fake.advance(50 * US)
+    t.computing()
+    assert t.t_s == pytest.approx((3 * PERIOD_NS + 50 * US) / 1e9 * 4.0)
+    fake.advance(120 * US)
+    assert t.compute_us() == pytest.approx(120.0)
+    t.done()
+    assert t.compute_ns == 120 * US

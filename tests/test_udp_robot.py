@@ -32,7 +32,13 @@ import pytest
 from controller.drivers.base import DriverError, DriverTimeout
 from controller.drivers.netft import NetFTConfig, NetFTSensor
 from controller.drivers.sim import SimRobotConfig
-from controller.drivers.udp import (
+from controller.drivers.udp import UdpRobot, UdpRobotConfig, parse_udp_url
+from controller.endpoints import parse_host_port
+from controller.errors import InputError
+from controller.sim.peer import PeerConfig, RobotPeer
+from controller.sim.plant import RobotModel
+from controller.wire import PHASE
+from controller.wire.robot_udp import (
     BYE,
     COMMAND_SIZE,
     FAULT_BAD_COMMAND,
@@ -52,17 +58,9 @@ from controller.drivers.udp import (
     PacketError,
     SessionPacket,
     StatePacket,
-    UdpRobot,
-    UdpRobotConfig,
     decode,
     packet_error,
-    parse_endpoint,
-    parse_udp_url,
 )
-from controller.errors import InputError
-from controller.sim.peer import PeerConfig, RobotPeer
-from controller.sim.plant import RobotModel
-from controller.wire import PHASE
 
 HOST = "127.0.0.1"
 REPO = Path(__file__).resolve().parents[1]
@@ -339,9 +337,9 @@ def test_parse_udp_url_rejects(text: str, message: str) -> None:
 
 
 def test_listen_endpoint_allows_port_zero_and_config_checks() -> None:
-    assert parse_endpoint("127.0.0.1:0", "--listen", allow_port_zero=True) == ("127.0.0.1", 0)
+    assert parse_host_port("127.0.0.1:0", "--listen", allow_port_zero=True) == ("127.0.0.1", 0)
     with pytest.raises(InputError, match="--robot"):
-        parse_endpoint("127.0.0.1:0", "--robot")
+        parse_host_port("127.0.0.1:0", "--robot")
     for bad in ({"rate_hz": 0.0}, {"timeout_periods": math.nan}, {"max_speed_mps": -1.0}):
         with pytest.raises(InputError):
             UdpRobotConfig(HOST, 7600, **bad)  # type: ignore[arg-type]

@@ -1,8 +1,11 @@
 """The driver interfaces: what the loop needs from a robot and from force sensors.
 
-A robot driver delivers one `RobotState` per cycle and takes one velocity command. Drivers
-whose robot streams state at its own rate (the UDP peer, KUKA FRI) block in `read_state`
-until the next packet: those packets are the loop's clock. Drivers are context managers.
+A robot driver delivers one `RobotState` per cycle and takes one velocity command, returning
+what it really sent (after its own limits): that is what the record holds. Drivers whose
+robot streams state at its own rate (the UDP peer, KUKA FRI) block in `read_state` until the
+next packet: those packets are the loop's clock. What a driver may offer beyond that has a
+default here (`state_timeout_s`, `link_stats`, `drilling_force_n`), so the loop never probes
+for it. Drivers are context managers; controller.drivers.registry picks one by URL scheme.
 """
 
 from __future__ import annotations
@@ -57,8 +60,12 @@ class RobotState:
     f_int_n: float = float("nan")  # interaction force F_int, N
     f_h_n: float = float("nan")  # human force F_h, N
     truth: int = UNKNOWN  # ground-truth subtask (simulation only)
-    fault: int = 0  # robot fault code, 0 = none
+    fault: int = 0  # the robot's latched fault, a RobotFault code (0 = none)
     surface_x_m: float = float("nan")  # workpiece surface position if the robot knows it
+
+
+STATE_TIMEOUT_PERIODS = 2.5
+"""Default `state_timeout_s`, in loop periods: a robot that stops streaming faults in < 3."""
 
 
 class RobotDriver(ABC):
@@ -100,6 +107,15 @@ class RobotDriver(ABC):
         """True when read_state blocks until the robot's next packet (the robot is the clock)."""
         return False
 
+    @property
+    def state_timeout_s(self) -> float:
+        """How long a robot-paced loop waits for the next state before it faults, s."""
+        return STATE_TIMEOUT_PERIODS / self.rate_hz
+
+    def link_stats(self) -> dict[str, int] | None:
+        """Counts the driver keeps about its link (packets, losses, ...), None without one."""
+        return None
+
     def __enter__(self) -> RobotDriver:
         self.connect()
         return self
@@ -140,6 +156,10 @@ class ForceSensor(ABC):
     @abstractmethod
     def tare(self) -> None:
         """Zero the sensor at its current load (software bias)."""
+
+    def drilling_force_n(self, reading: ForceReading) -> float:
+        """The force along the robot's drilling axis +X of a reading, N (default: Fz)."""
+        return reading.fz_n
 
     @abstractmethod
     def disconnect(self) -> None: ...

@@ -19,9 +19,7 @@ No background thread: the loop calls `read()` every cycle, which is often enough
 
 from __future__ import annotations
 
-import ipaddress
 import math
-import re
 import select
 import socket
 import struct
@@ -32,6 +30,7 @@ from typing import Final, Literal
 import numpy as np
 
 from controller.drivers.base import DriverError, DriverTimeout, ForceReading, ForceSensor, open_udp
+from controller.endpoints import parse_host_port
 from controller.errors import InputError
 
 RDT_PORT: Final = 49152
@@ -503,35 +502,6 @@ class NetFTSensor(ForceSensor):
 # --- the command line's sensor URL ----------------------------------------------------------
 
 URL_SCHEME: Final = "netft://"
-_HOSTNAME_LABEL = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?$")
-
-
-def _parse_endpoint(text: str, role: str, whole: str) -> tuple[str, int]:
-    """'HOST' or 'HOST:PORT' -> (host, port); InputError naming the problem."""
-    if not text:
-        raise InputError(f"--sensors {whole!r}: the {role} sensor's host is empty")
-    host, sep, port_text = text.partition(":")
-    port = RDT_PORT
-    if sep:
-        if not port_text.isdigit() or not port_text.isascii():
-            raise InputError(
-                f"--sensors {whole!r}: the {role} sensor's port {port_text!r} is not a number"
-            )
-        port = int(port_text)
-        if not 1 <= port <= 65535:
-            raise InputError(
-                f"--sensors {whole!r}: the {role} sensor's port {port} not in 1..65535"
-            )
-    if not host:
-        raise InputError(f"--sensors {whole!r}: the {role} sensor's host is empty")
-    if re.fullmatch(r"[0-9.]+", host):
-        try:
-            ipaddress.IPv4Address(host)
-        except ValueError:
-            raise InputError(f"--sensors {whole!r}: {host!r} is not a valid IPv4 address") from None
-    elif len(host) > 253 or not all(_HOSTNAME_LABEL.match(p) for p in host.split(".")):
-        raise InputError(f"--sensors {whole!r}: {host!r} is not a valid host name")
-    return host, port
 
 
 def parse_netft_url(text: str) -> tuple[NetFTConfig, NetFTConfig]:
@@ -550,18 +520,17 @@ def parse_netft_url(text: str) -> tuple[NetFTConfig, NetFTConfig]:
     parts = text[len(URL_SCHEME) :].split(",")
     if len(parts) == 2 and parts[1].lower().startswith(URL_SCHEME):
         parts[1] = parts[1][len(URL_SCHEME) :]  # the spelling netft://A,netft://B
-    if any(c.isspace() or c in "/?#@[]" for part in parts for c in part):
-        raise InputError(
-            f"--sensors {text!r}: expected only HOST[:PORT],HOST[:PORT] after netft:// "
-            f"(no spaces, paths, queries or IPv6)"
-        )
     if len(parts) != 2:
         raise InputError(
             f"--sensors {text!r}: expected two hosts (interaction, human) separated by a comma, "
             f"got {len(parts)}"
         )
-    interaction = _parse_endpoint(parts[0], "interaction", text)
-    human = _parse_endpoint(parts[1], "human", text)
+    interaction, human = (
+        parse_host_port(
+            part, f"--sensors {text!r}", subject=f"the {role} sensor's", default_port=RDT_PORT
+        )
+        for part, role in zip(parts, ("interaction", "human"), strict=True)
+    )
     if (interaction[0].lower(), interaction[1]) == (human[0].lower(), human[1]):
         raise InputError(
             f"--sensors {text!r}: the interaction and human sensors are the same box "

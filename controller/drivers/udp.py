@@ -1,18 +1,5 @@
-"""The UDP robot protocol (packet codec) and the `UdpRobot` driver that speaks it.
-
-A robot (the simulated peer `phrilab sim-robot`, or a bridge in front of a real robot) sends a
-STATE packet every cycle on its own clock; the controller answers each with a COMMAND. The
-robot's packets are the loop's clock (`paces_loop`). Full description: docs/robot-protocol.md.
-
-Every packet: little-endian, fixed size, `b"PR"` magic, protocol version, type byte, the
-sender's uint32 sequence number, and a CRC-32 (zlib) of all preceding bytes as its last field.
-
-- STATE   robot -> controller, 84 bytes: seq, last command seq received, period, fault, status,
-          truth, t_s, x, v, F_int, F_h (NaN without sensors), surface (NaN unless simulated),
-          the velocity the robot is applying;
-- COMMAND controller -> robot, 28 bytes: seq, state seq answered, flags (e-stop, reset),
-          trial phase shown to the participant, v_ref;
-- HELLO / BYE controller -> robot, 16 bytes: start (restart) / end the state stream.
+"""The `UdpRobot` driver: a robot speaking the phrilab UDP protocol (controller.wire.robot_udp,
+docs/robot-protocol.md). The robot's STATE packets are the loop's clock (`paces_loop`).
 
     with UdpRobot(parse_udp_url("udp://127.0.0.1:7600")) as robot:
         while True:
@@ -22,12 +9,9 @@ sender's uint32 sequence number, and a CRC-32 (zlib) of all preceding bytes as i
 
 from __future__ import annotations
 
-import ipaddress
 import math
-import re
 import select
 import socket
-import struct
 import time
 import zlib
 from dataclasses import asdict, dataclass
@@ -35,253 +19,56 @@ from typing import Final
 
 import numpy as np
 
-from controller.drivers.base import DriverError, DriverTimeout, RobotDriver, RobotState, open_udp
+from controller.drivers.base import (
+    STATE_TIMEOUT_PERIODS,
+    DriverError,
+    DriverTimeout,
+    RobotDriver,
+    RobotState,
+    open_udp,
+)
+from controller.endpoints import parse_host_port
 from controller.errors import InputError
 from controller.wire import PHASE
+from controller.wire.robot_udp import (
+    BYE,
+    COMMAND,
+    COMMAND_BODY,
+    COMMAND_SIZE,
+    CRC,
+    DEFAULT_PORT,
+    FLAG_ESTOP,
+    FLAG_RESET,
+    HELLO,
+    MAGIC,
+    STATE,
+    STATE_BODY,
+    STATE_SIZE,
+    U32,
+    VERSION,
+    SessionPacket,
+    packet_error,
+    period_us,
+    seq_ahead,
+)
 
-MAGIC: Final = b"PR"
-VERSION: Final = 1
-
-# Packet types (byte 3).
-STATE: Final = 1
-COMMAND: Final = 2
-HELLO: Final = 3
-BYE: Final = 4
-TYPE_NAMES: Final = {STATE: "STATE", COMMAND: "COMMAND", HELLO: "HELLO", BYE: "BYE"}
-
-HEADER: Final = struct.Struct("<2sBBI")  # magic, version, type, seq
-STATE_BODY: Final = struct.Struct("<2sBBIIIHHb3xddddddd")  # everything before the CRC
-COMMAND_BODY: Final = struct.Struct("<2sBBIIHbxd")
-SESSION_BODY: Final = struct.Struct("<2sBBII")  # HELLO and BYE
-CRC: Final = struct.Struct("<I")
-STATE_SIZE: Final = STATE_BODY.size + CRC.size  # 84
-COMMAND_SIZE: Final = COMMAND_BODY.size + CRC.size  # 28
-SESSION_SIZE: Final = SESSION_BODY.size + CRC.size  # 16
-SIZES: Final = {STATE: STATE_SIZE, COMMAND: COMMAND_SIZE, HELLO: SESSION_SIZE, BYE: SESSION_SIZE}
-
-# COMMAND flags.
-FLAG_ESTOP: Final = 1 << 0  # e-stop asserted: the robot stops and latches FAULT_ESTOP
-FLAG_RESET: Final = 1 << 1  # clear a latched fault (honoured only with v_ref = 0, no e-stop)
-
-# STATE status bits.
-STATUS_SIM: Final = 1 << 0  # the robot is a simulation: truth and surface are meaningful
-STATUS_BRAKING: Final = 1 << 1  # the robot is stopping on its own (fault, no controller)
-STATUS_LIMITED: Final = 1 << 2  # the last v_ref was clamped to the robot's speed limit
-
-# STATE fault codes (latched by the robot until a COMMAND with FLAG_RESET).
-FAULT_NONE: Final = 0
-FAULT_COMMAND_TIMEOUT: Final = 1  # no COMMAND for the robot's watchdog cycles
-FAULT_ESTOP: Final = 2  # a COMMAND asserted the e-stop flag
-FAULT_BAD_COMMAND: Final = 3  # a COMMAND carried a non-finite v_ref
-FAULT_NAMES: Final = {
-    FAULT_NONE: "none",
-    FAULT_COMMAND_TIMEOUT: "command timeout",
-    FAULT_ESTOP: "e-stop",
-    FAULT_BAD_COMMAND: "bad command",
-}
-
-DEFAULT_PORT: Final = 7600
-TIMEOUT_PERIODS: Final = 2.5  # read_state's suggested timeout: a stopped robot faults in < 3
+TIMEOUT_PERIODS: Final = STATE_TIMEOUT_PERIODS  # read_state's suggested timeout
 MAX_DRAIN: Final = 4096  # datagrams handled per read_state at most, so a flood cannot stall it
 _RECV_BUFFER_BYTES: Final = 256  # > STATE_SIZE, so an oversized datagram shows as oversized
 _HELLO_RESEND_S: Final = 0.1  # UDP may lose the HELLO: resend this often while connecting
-_U32: Final = 0xFFFF_FFFF
-
-# Why a datagram was dropped, in the order the checks run.
-REJECT_REASONS: Final = (
-    "truncated",  # shorter than its type's size (or than a header)
-    "oversized",  # longer than its type's size
-    "bad_magic",  # not this protocol
-    "bad_version",  # another protocol version
-    "wrong_type",  # unknown type, or a type this side does not receive
-    "bad_checksum",  # CRC-32 mismatch
-)
-
-
-class PacketError(InputError):
-    """A datagram that is not a valid packet; `reason` is one of REJECT_REASONS."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
-
-
-# --- packets -------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class StatePacket:
-    """Robot -> controller, once per robot cycle. Robot frame, drilling axis X, SI units."""
-
-    seq: int  # robot cycle number (uint32, +1 per cycle, never restarts while running)
-    ack_seq: int  # seq of the last COMMAND the robot accepted, 0 before the first
-    period_us: int  # the robot's cycle period, us
-    fault: int = FAULT_NONE  # FAULT_* code, latched until reset
-    status: int = 0  # STATUS_* bits
-    truth: int = -1  # ground-truth subtask (controller.subtask codes), -1 unless simulated
-    t_s: float = 0.0  # robot clock, s
-    x_m: float = 0.0
-    v_mps: float = 0.0
-    f_int_n: float = math.nan  # interaction force F_int, N; NaN when the robot has no sensor
-    f_h_n: float = math.nan  # human force F_h, N; NaN when the robot has no sensor
-    surface_x_m: float = math.nan  # workpiece surface position, m; NaN unless simulated
-    v_cmd_mps: float = 0.0  # velocity the robot is applying (after its limits and braking)
-
-    def pack(self) -> bytes:
-        body = STATE_BODY.pack(
-            MAGIC,
-            VERSION,
-            STATE,
-            self.seq & _U32,
-            self.ack_seq & _U32,
-            self.period_us,
-            self.fault,
-            self.status,
-            self.truth,
-            self.t_s,
-            self.x_m,
-            self.v_mps,
-            self.f_int_n,
-            self.f_h_n,
-            self.surface_x_m,
-            self.v_cmd_mps,
-        )
-        return body + CRC.pack(zlib.crc32(body))
-
-
-@dataclass(frozen=True, slots=True)
-class CommandPacket:
-    """Controller -> robot, answering one STATE."""
-
-    seq: int  # the controller's command number (uint32, from 1 after each HELLO)
-    ack_seq: int  # seq of the STATE this command answers
-    v_ref_mps: float  # velocity reference along X, m/s
-    phase: int = PHASE.NONE  # TrialPhase shown to the participant (the sim's participant sees it)
-    flags: int = 0  # FLAG_* bits
-
-    def pack(self) -> bytes:
-        body = COMMAND_BODY.pack(
-            MAGIC,
-            VERSION,
-            COMMAND,
-            self.seq & _U32,
-            self.ack_seq & _U32,
-            self.flags,
-            self.phase,
-            self.v_ref_mps,
-        )
-        return body + CRC.pack(zlib.crc32(body))
-
-
-@dataclass(frozen=True, slots=True)
-class SessionPacket:
-    """Controller -> robot: HELLO (start streaming STATE to my address) or BYE (stop)."""
-
-    kind: int  # HELLO or BYE
-    seq: int = 0
-    period_us: int = 0  # the period the controller expects, us; 0 = any
-
-    def pack(self) -> bytes:
-        body = SESSION_BODY.pack(MAGIC, VERSION, self.kind, self.seq & _U32, self.period_us)
-        return body + CRC.pack(zlib.crc32(body))
-
-
-Packet = StatePacket | CommandPacket | SessionPacket
-
-
-def packet_error(data: bytes | bytearray | memoryview, nbytes: int | None = None) -> str | None:
-    """Why `data[:nbytes]` is not a valid packet (one of REJECT_REASONS), or None if it is."""
-    n = len(data) if nbytes is None else nbytes
-    if n < HEADER.size:
-        return "truncated"
-    if data[0:2] != MAGIC:
-        return "bad_magic"
-    if data[2] != VERSION:
-        return "bad_version"
-    size = SIZES.get(data[3])
-    if size is None:
-        return "wrong_type"
-    if n != size:
-        return "truncated" if n < size else "oversized"
-    mv = memoryview(data)
-    if zlib.crc32(mv[: size - CRC.size]) != CRC.unpack_from(mv, size - CRC.size)[0]:
-        return "bad_checksum"
-    return None
-
-
-def decode(data: bytes | bytearray | memoryview) -> Packet:
-    """A packet from one datagram; PacketError (with its reason) for anything invalid."""
-    reason = packet_error(data)
-    if reason is not None:
-        kind = data[3] if len(data) >= HEADER.size else None
-        raise PacketError(
-            reason,
-            f"invalid robot packet ({reason}): {len(data)} bytes, type {kind}, "
-            f"head {bytes(data[:8]).hex()}",
-        )
-    kind = data[3]
-    if kind == STATE:
-        f = STATE_BODY.unpack_from(data)
-        return StatePacket(*f[3:])
-    if kind == COMMAND:
-        _, _, _, seq, ack, flags, phase, v = COMMAND_BODY.unpack_from(data)
-        return CommandPacket(seq=seq, ack_seq=ack, v_ref_mps=v, phase=phase, flags=flags)
-    _, _, kind, seq, period_us = SESSION_BODY.unpack_from(data)
-    return SessionPacket(kind=kind, seq=seq, period_us=period_us)
-
-
-def seq_ahead(seq: int, ref: int) -> int:
-    """How far uint32 sequence `seq` is ahead of `ref`, as a signed 32-bit difference."""
-    d = (seq - ref) & _U32
-    return d - 0x1_0000_0000 if d >= 0x8000_0000 else d
-
-
-def period_us(rate_hz: float) -> int:
-    return int(round(1e6 / rate_hz))
 
 
 # --- addresses -----------------------------------------------------------------------------
 
 URL_SCHEME: Final = "udp://"
-_HOSTNAME_LABEL = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?$")
-
-
-def parse_endpoint(text: str, what: str, allow_port_zero: bool = False) -> tuple[str, int]:
-    """'HOST:PORT' (IPv4 address or host name) -> (host, port); InputError naming the problem.
-
-    `what` names the option in messages ("--robot", "--listen"). Port 0 (any free port) only
-    with allow_port_zero.
-    """
-    if not isinstance(text, str) or not text:
-        raise InputError(f"{what} {text!r}: expected HOST:PORT")
-    if any(c.isspace() or c in "/?#@[]," for c in text):
-        raise InputError(f"{what} {text!r}: expected HOST:PORT (no spaces, paths, queries or IPv6)")
-    host, sep, port_text = text.rpartition(":")
-    if not sep:
-        raise InputError(f"{what} {text!r}: expected HOST:PORT, the port is missing")
-    if not host:
-        raise InputError(f"{what} {text!r}: the host is empty")
-    if not port_text.isascii() or not port_text.isdigit():
-        raise InputError(f"{what} {text!r}: the port {port_text!r} is not a number")
-    port = int(port_text)
-    low = 0 if allow_port_zero else 1
-    if not low <= port <= 65535:
-        raise InputError(f"{what} {text!r}: the port {port} is not in {low}..65535")
-    if re.fullmatch(r"[0-9.]+", host):
-        try:
-            ipaddress.IPv4Address(host)
-        except ValueError:
-            raise InputError(f"{what} {text!r}: {host!r} is not a valid IPv4 address") from None
-    elif len(host) > 253 or not all(_HOSTNAME_LABEL.match(p) for p in host.split(".")):
-        raise InputError(f"{what} {text!r}: {host!r} is not a valid host name")
-    return host, port
 
 
 def parse_udp_url(text: str, **options: float | str | int) -> UdpRobotConfig:
     """`udp://HOST:PORT` -> UdpRobotConfig (other fields from `options` or their defaults)."""
     if not isinstance(text, str) or not text.lower().startswith(URL_SCHEME):
         raise InputError(f"--robot {text!r}: expected udp://HOST:PORT")
-    host, port = parse_endpoint(text[len(URL_SCHEME) :], "--robot")
+    rest = text[len(URL_SCHEME) :]
+    host, port = parse_host_port(rest, f"--robot {rest!r}")
     return UdpRobotConfig(host=host, port=port, **options)  # type: ignore[arg-type]
 
 
@@ -364,7 +151,7 @@ class UdpRobot(RobotDriver):
     connect() sends HELLO (again every 0.1 s) until the first valid STATE, and checks the
     robot's period against rate_hz. read_state(timeout_s) returns the newest valid STATE,
     blocking until one arrives; send_command(v_ref) answers it. Faults the robot reports come
-    back in RobotState.fault (FAULT_* codes); `request_reset()` clears them, `set_estop()`
+    back in RobotState.fault (RobotFault codes); `request_reset()` clears them, `set_estop()`
     asserts the e-stop flag, `show(phase)` sets the trial phase sent with each command.
     """
 
@@ -409,6 +196,10 @@ class UdpRobot(RobotDriver):
         arrived as long as the loop's own work takes under half a period.
         """
         return self.config.timeout_periods * self._period_s
+
+    def link_stats(self) -> dict[str, int]:
+        """Datagram counts since connect() (UdpRobotStats)."""
+        return self.stats.as_dict()
 
     @property
     def connected(self) -> bool:
@@ -515,7 +306,7 @@ class UdpRobot(RobotDriver):
             v = vmax
         elif v < -vmax:
             v = -vmax
-        self._cmd_seq = seq = (self._cmd_seq + 1) & _U32
+        self._cmd_seq = seq = (self._cmd_seq + 1) & U32
         COMMAND_BODY.pack_into(
             self._out, 0, MAGIC, VERSION, COMMAND, seq, self._last_seq, flags, self._phase, v
         )
@@ -708,39 +499,10 @@ class UdpRobot(RobotDriver):
 
 
 __all__ = [
-    "BYE",
-    "COMMAND",
-    "COMMAND_SIZE",
     "DEFAULT_PORT",
-    "FAULT_BAD_COMMAND",
-    "FAULT_COMMAND_TIMEOUT",
-    "FAULT_ESTOP",
-    "FAULT_NAMES",
-    "FAULT_NONE",
-    "FLAG_ESTOP",
-    "FLAG_RESET",
-    "HELLO",
-    "MAGIC",
-    "REJECT_REASONS",
-    "SESSION_SIZE",
-    "STATE",
-    "STATE_SIZE",
-    "STATUS_BRAKING",
-    "STATUS_LIMITED",
-    "STATUS_SIM",
     "TIMEOUT_PERIODS",
-    "VERSION",
-    "CommandPacket",
-    "PacketError",
-    "SessionPacket",
-    "StatePacket",
     "UdpRobot",
     "UdpRobotConfig",
     "UdpRobotStats",
-    "decode",
-    "packet_error",
-    "parse_endpoint",
     "parse_udp_url",
-    "period_us",
-    "seq_ahead",
 ]

@@ -1,7 +1,7 @@
 """The simulated robot as a UDP peer: the plant in its own process, on its own clock.
 
 `RobotPeer` runs a `SimRobot` (one-row plant) paced by time.monotonic targets (k periods after
-the start, never drifting), speaks the phrilab UDP robot protocol (controller.drivers.udp,
+the start, never drifting), speaks the phrilab UDP robot protocol (controller.wire.robot_udp,
 docs/robot-protocol.md) and, optionally, emulates the two ATI Net F/T boxes, serviced from the
 same loop (no threads). Each cycle (`step()`):
 
@@ -11,12 +11,10 @@ same loop (no threads). Each cycle (`step()`):
 4. advance the plant one cycle, measure;
 5. Net F/T boxes (if any) send their record, then the STATE goes to the controller.
 
-`run()` does the same steps in the order a real robot's interface does them: at the cycle's
-start it sends the state measured at the end of the last cycle (5), then waits for the
-controller's answer until a quarter period before the next start (1), and only then does its
-own work (2-4) for the next state. The numbers are those of `step()`; what changes is that the
-state leaves on time, and that the plant's work no longer sits between the state and the
-controller's cycle (with both on one CPU it filled the caches the controller then missed).
+`run()` gives the numbers of `step()` in a real robot interface's order: at the cycle's start
+the state measured at the end of the last cycle leaves (5), the controller's answer is awaited
+until a quarter period before the next start (1), then the plant works (2-4), so its work
+never sits between a state and the controller's cycle.
 
 Faults latch until a COMMAND with FLAG_RESET and v_ref = 0 (a new HELLO clears a command
 timeout too: the old controller is gone).
@@ -43,7 +41,9 @@ import numpy as np
 from controller.drivers.base import RobotState
 from controller.drivers.netft_emulator import NetFTEmulator
 from controller.drivers.sim import SimRobot, SimRobotConfig
-from controller.drivers.udp import (
+from controller.errors import InputError
+from controller.wire import PHASE
+from controller.wire.robot_udp import (
     BYE,
     COMMAND,
     COMMAND_BODY,
@@ -62,15 +62,13 @@ from controller.drivers.udp import (
     STATUS_BRAKING,
     STATUS_LIMITED,
     STATUS_SIM,
+    U32,
     VERSION,
     packet_error,
     period_us,
     seq_ahead,
 )
-from controller.errors import InputError
-from controller.wire import PHASE
 
-_U32: Final = 0xFFFF_FFFF
 _RECV_BUFFER_BYTES: Final = 256
 MAX_DRAIN: Final = 256  # datagrams handled per cycle at most
 TIMING_WINDOW_S: Final = 60.0  # cycle periods kept for the timing summary
@@ -400,7 +398,7 @@ class RobotPeer:
         robot.show(self._phase)
         robot.send_command(v)
         self._state = robot.read_state()
-        self._seq = (self._seq + 1) & _U32
+        self._seq = (self._seq + 1) & U32
         stats.cycles += 1
         self._t_robot_s = stats.cycles * self.period_s
 

@@ -138,11 +138,11 @@ def run_trials(
             k = 0
         if not alive.any():
             break
-        plant.advance(v_ref, loop.phase)
+        plant.advance(np.asarray(v_ref), np.asarray(loop.phase))
     runs = []
     for r in range(n):
         recs = np.concatenate(chunks[r]) if chunks[r] else np.zeros(0, RECORD_DTYPE)
-        phase = TrialPhase(int(loop.phase[r]))
+        phase = TrialPhase(int(loop.xp.get(loop.phase, r)))
         outcome = {TrialPhase.DONE: "done", TrialPhase.FAULTED: "faulted"}.get(phase, "aborted")
         runs.append(
             TrialRun(

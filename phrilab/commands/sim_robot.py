@@ -20,7 +20,7 @@ import time
 from types import FrameType
 
 from controller.drivers.sim import SimRobotConfig
-from controller.drivers.udp import parse_endpoint
+from controller.endpoints import parse_host_port
 from controller.errors import InputError
 from controller.realtime import release_realtime, request_realtime
 from controller.sim.peer import PeerConfig, RobotPeer
@@ -79,7 +79,7 @@ def _netft_ports(text: str) -> tuple[int, int]:
 
 
 def build_config(args: argparse.Namespace) -> PeerConfig:
-    host, port = parse_endpoint(args.listen, "--listen", allow_port_zero=True)
+    host, port = parse_host_port(args.listen, f"--listen {args.listen!r}", allow_port_zero=True)
     robot = SimRobotConfig(
         rate_hz=args.rate,
         material=args.material,

@@ -1,30 +1,22 @@
-"""The wire between the controller process and everything else, in one typed module.
+"""Records and events: what the controller publishes every cycle (shared-memory ring, trial
+log, trial files, sample chunks), with units in the field names.
 
-Everything that crosses a process boundary is defined here, with units in the names:
+- `RECORD_DTYPE`: one loop cycle (controller -> server, files);
+- `EVENT_DTYPE`: one event (phase change, label, safety event, command, fault), stamped with
+  the controller's cycle and clock (controller -> server, files);
+- `TrialPhase`, `SafetyFlag`, `EventKind`: the integer codes those records carry.
 
-- `RECORD_DTYPE`: one loop cycle, as written to the shared-memory ring, the durable trial log
-  and the trial files (controller -> server, files).
-- `EVENT_DTYPE`: one event (phase change, prompt, safety event, operator action), with the
-  controller's timestamp (controller -> server, files).
-- trial phases, safety flags and event kinds: the integer codes those records carry;
-- the command channel's requests (server -> controller), validated by `parse_command`.
-
-Both sides check `SCHEMA_VERSION`; a change to any layout here bumps it.
+Readers and writers check `SCHEMA_VERSION`; a change to any layout here bumps it (the .phtrial
+files and the database's sample chunks store it).
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping
-from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from types import SimpleNamespace
-from typing import Any, Final
+from typing import Final
 
 import numpy as np
-
-from controller.conditions import parse_condition
-from controller.errors import InputError
 
 SCHEMA_VERSION: Final = 1
 
@@ -162,7 +154,7 @@ class EventKind(IntEnum):
     LABEL = 2  # code: new processed label
     SAFETY = 3  # code: SafetyFlag bits newly raised; text: reason
     COMMAND = 4  # text: command accepted (arm, abort, estop, ...)
-    FAULT = 5  # text: what failed
+    FAULT = 5  # code: SafetyFlag bit; value: the Fault (controller.wire.faults); text: what
     INFO = 6  # text: anything worth keeping (model loaded, OS grants, ...)
 
 
@@ -192,115 +184,3 @@ def layout(dtype: np.dtype) -> list[tuple[str, str, int]]:
     fields = dtype.fields
     assert fields is not None
     return [(n, fields[n][0].str, int(fields[n][1])) for n in dtype.names or ()]
-
-
-# --- Command channel (server -> controller) ----------------------------------------------
-# Newline-delimited JSON over a local (Unix) socket, one request -> one reply:
-#   request {"id": N, "type": TYPE, ...fields}
-#   reply   {"id": N, "ok": true, "result": {...}}  or  {"id": N, "ok": false, "error": "..."}
-# A connection first proves it holds the data dir's key (HMAC-SHA256 of a nonce; see
-# controller.channel). Every request is validated here before it can reach the loop.
-
-MAX_MESSAGE_BYTES: Final = 1 << 20
-COMMAND_TYPES: Final = (
-    "ping",  # -> {"t_s": controller clock}
-    "status",  # -> the status document
-    "arm",  # start a trial (fields below) -> {"trial_id"}
-    "abort",  # abort the running trial (optional "reason")
-    "end",  # end the running trial now (operator): done
-    "estop",  # latched emergency stop (optional "reason")
-    "reset",  # clear the e-stop and latched faults
-    "tare",  # zero both force sensors (refused while moving or during a trial)
-    "load_model",  # {"path"}: validate and load a classifier model file
-    "shutdown",  # safe stop and exit
-)
-SOURCES: Final = ("oracle", "rules", "model")
-
-
-@dataclass(frozen=True)
-class Command:
-    """A validated request. `fields` holds the type-specific, already-checked values."""
-
-    id: int
-    type: str
-    fields: dict[str, Any]
-
-
-def _field(msg: Mapping[str, Any], name: str, kind: type | tuple[type, ...], where: str) -> Any:
-    value = msg.get(name)
-    if isinstance(value, bool) and kind is not bool:
-        raise InputError(f"{where}: {name} must be {_kind_name(kind)}, got a boolean")
-    if not isinstance(value, kind):
-        raise InputError(f"{where}: {name} must be {_kind_name(kind)}, got {value!r}")
-    return value
-
-
-def _kind_name(kind: type | tuple[type, ...]) -> str:
-    kinds = kind if isinstance(kind, tuple) else (kind,)
-    names = {int: "an integer", float: "a number", str: "a string", dict: "an object"}
-    return " or ".join(names.get(k, k.__name__) for k in kinds)
-
-
-def parse_command(raw: Any) -> Command:
-    """Validate one request; InputError naming the problem (the reply's error text)."""
-    if not isinstance(raw, Mapping):
-        raise InputError("a command must be a JSON object")
-    cid = raw.get("id")
-    if isinstance(cid, bool) or not isinstance(cid, int) or cid < 0:
-        raise InputError("a command needs a non-negative integer id")
-    ctype = raw.get("type")
-    if ctype not in COMMAND_TYPES:
-        raise InputError(f"unknown command type {ctype!r}")
-    where = f"{ctype} command"
-    allowed = {"id", "type", *_ALLOWED.get(ctype, ())}
-    unknown = sorted(set(raw) - allowed)
-    if unknown:
-        raise InputError(f"{where}: unknown field {unknown[0]!r}")
-    fields: dict[str, Any] = {}
-    if ctype == "arm":
-        tid = _field(raw, "trial_id", int, where)
-        if tid <= 0:
-            raise InputError(f"{where}: trial_id must be > 0")
-        fields["trial_id"] = tid
-        fields["condition"] = parse_condition(_field(raw, "condition", dict, where))
-        depth = float(_field(raw, "target_depth_m", (int, float), where))
-        if not (math.isfinite(depth) and 0.0005 <= depth <= 0.05):
-            raise InputError(f"{where}: target_depth_m must be 0.0005-0.05 m, got {depth!r}")
-        fields["target_depth_m"] = depth
-        surface = raw.get("surface_x_m", "detect")
-        if surface == "detect" or surface is None:
-            fields["surface_x_m"] = None
-        else:
-            if isinstance(surface, bool) or not isinstance(surface, int | float):
-                raise InputError(f'{where}: surface_x_m must be a number or "detect"')
-            if not (math.isfinite(surface) and -1.0 <= surface <= 2.0):
-                raise InputError(f"{where}: surface_x_m out of range: {surface!r}")
-            fields["surface_x_m"] = float(surface)
-        source = raw.get("source", "model" if raw.get("model") else "oracle")
-        if source not in SOURCES:
-            raise InputError(f"{where}: source must be one of {', '.join(SOURCES)}")
-        fields["source"] = source
-        model = raw.get("model")
-        if model is not None and not isinstance(model, str):
-            raise InputError(f"{where}: model must be a file path")
-        if source == "model" and not model:
-            raise InputError(f"{where}: source 'model' needs a model file")
-        fields["model"] = model
-        if fields["condition"].schedule == "distance" and fields["surface_x_m"] is None:
-            raise InputError(f"{where}: a distance schedule needs a calibrated surface_x_m")
-    elif ctype in ("abort", "estop"):
-        reason = raw.get("reason", "operator")
-        if not isinstance(reason, str) or len(reason) > 200:
-            raise InputError(f"{where}: reason must be a string of at most 200 characters")
-        fields["reason"] = reason
-    elif ctype == "load_model":
-        fields["path"] = _field(raw, "path", str, where)
-    return Command(id=cid, type=ctype, fields=fields)
-
-
-_ALLOWED: Final = {
-    "arm": ("trial_id", "condition", "target_depth_m", "surface_x_m", "model", "source"),
-    "abort": ("reason",),
-    "estop": ("reason",),
-    "load_model": ("path",),
-}
