@@ -15,8 +15,8 @@ The writer never waits on a reader. A reader copies tail stamps, then payloads, 
 stamps, and keeps a record only if both stamps are n + 1: a tail that moved on means the writer
 lapped the reader (counted as `lost`), a head that moved on means the slot was overwritten
 while it was being copied (counted as `torn`). This relies on the writer's stores and the
-reader's loads each staying in program order, which x86-64 (TSO) guarantees; see
-docs/stream.md.
+reader's loads each staying in program order, which x86-64 (TSO) guarantees; writers and
+readers refuse to start on any other CPU (StreamPlatformError). See docs/stream.md.
 
     writer = StreamWriter(stream_name(data_dir))          # controller
     writer.write(record)                                   # every cycle, ~1 us
@@ -33,6 +33,7 @@ import hashlib
 import json
 import mmap
 import os
+import platform
 import struct
 import time
 from collections.abc import Iterator, Mapping
@@ -102,6 +103,26 @@ class StreamBusyError(StreamError):
 
 class StreamLayoutError(StreamError):
     """The segment's format, schema version or record layout is not this process's."""
+
+
+class StreamPlatformError(StreamError):
+    """The machine's memory ordering is not known to keep the ring's protocol safe."""
+
+
+TSO_MACHINES: Final = frozenset({"x86_64", "amd64", "AMD64"})
+"""`platform.machine()` names of x86-64 CPUs: total store order and single 8-byte stores,
+which the ring's lock-free protocol relies on (docs/stream.md)."""
+
+
+def check_platform() -> None:
+    """StreamPlatformError unless this CPU keeps stores and loads in program order (x86-64):
+    on a weakly ordered CPU (aarch64, ...) the ring would need barriers it does not have."""
+    machine = platform.machine()
+    if machine not in TSO_MACHINES:
+        raise StreamPlatformError(
+            f"the shared-memory stream needs x86-64 memory ordering (TSO); this machine is "
+            f"{machine or 'unknown'}, where readers could see torn records (docs/stream.md)"
+        )
 
 
 class WriterState(IntEnum):
@@ -327,6 +348,7 @@ class StreamWriter:
         event_dtype: np.dtype = EVENT_DTYPE,
         schema_version: int = SCHEMA_VERSION,
     ) -> None:
+        check_platform()
         for what, n, least in (
             ("capacity", capacity, 1),
             ("event_capacity", event_capacity, 1),
@@ -739,6 +761,7 @@ class StreamReader:
         schema_version: int = SCHEMA_VERSION,
         wait_s: float = 0.0,
     ) -> None:
+        check_platform()
         self.name = name
         self.path = segment_path(name)
         deadline = time.monotonic() + wait_s

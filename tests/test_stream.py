@@ -28,6 +28,7 @@ from controller.stream import (
     StreamError,
     StreamLayoutError,
     StreamNotFoundError,
+    StreamPlatformError,
     StreamReader,
     StreamWriter,
     WriterState,
@@ -255,6 +256,24 @@ def test_reader_refuses_other_formats_and_missing_segments(name: str) -> None:
         struct.pack_into("<I", writer._mm, 8, 99)  # a future segment format
         with pytest.raises(StreamLayoutError, match="format version 99"):
             StreamReader(name)
+
+
+@pytest.mark.parametrize("machine", ["aarch64", "arm64", "ppc64le", "riscv64", "i686", ""])
+def test_writer_and_reader_refuse_a_weakly_ordered_machine(
+    name: str, machine: str, monkeypatch: Any
+) -> None:
+    """The ring's lock-free protocol needs x86-64 ordering (TSO): elsewhere neither side
+    starts, and no segment is made."""
+    with StreamWriter(name, capacity=8):
+        monkeypatch.setattr(stream.platform, "machine", lambda: machine)
+        with pytest.raises(StreamPlatformError, match="x86-64 memory ordering"):
+            StreamReader(name)
+    with pytest.raises(StreamPlatformError, match=f"this machine is {machine or 'unknown'}"):
+        StreamWriter(name, capacity=8)
+    assert not segment_path(name).exists()
+    monkeypatch.setattr(stream.platform, "machine", lambda: "x86_64")
+    with StreamWriter(name, capacity=8), StreamReader(name):
+        pass
 
 
 # -- records across processes ---------------------------------------------------------------
