@@ -31,7 +31,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import IO, Any
 
-from controller.channel import ChannelClient, ChannelError
+from controller.channel import ChannelClient, ChannelError, ChannelUnavailable, CommandError
 from controller.errors import PhrilabError
 
 log = logging.getLogger("phrilab.server.supervisor")
@@ -409,14 +409,6 @@ class ControllerLink:
     """
 
     RETRY = frozenset({"ping", "status", "estop", "reset", "tare", "shutdown"})
-    _TRANSPORT = (
-        "controller not reachable",
-        "controller closed the channel",
-        "controller channel failed",
-        "controller speaks schema",
-        "controller refused the channel key",
-        "controller sent a malformed reply",
-    )
 
     def __init__(
         self, data_dir: Path, supervisor: Supervisor | None, timeout_s: float = 3.0
@@ -449,11 +441,10 @@ class ControllerLink:
         for attempt in (1, 2):
             try:
                 return client.request(type_, **fields)
-            except ChannelError as exc:
-                text = str(exc)
-                if not text.startswith(self._TRANSPORT):
-                    raise ControllerRefused(text) from None
+            except CommandError as exc:
+                raise ControllerRefused(str(exc)) from None
+            except ChannelUnavailable as exc:
                 client.close()
                 if attempt == 2 or type_ not in self.RETRY:
-                    raise ControllerUnavailable(text) from None
+                    raise ControllerUnavailable(str(exc)) from None
         raise AssertionError("unreachable")
