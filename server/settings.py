@@ -16,9 +16,11 @@ from typing import Any
 from pydantic import SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from controller.config import SUPPORTED_RATES_HZ
+from controller.endpoints import parse_endpoint
 from controller.errors import InputError
 
-RATES_HZ = (500, 1000)
+RATES_HZ = SUPPORTED_RATES_HZ
 """Loop rates the controller supports (paper: 500 Hz; designed for 1 kHz)."""
 
 DATABASE_FILE = "phrilab.db"
@@ -36,20 +38,6 @@ def _port_in_range(port: int, what: str) -> int:
     if not 1 <= port <= 65535:
         raise ValueError(f"{what} {port} is outside 1..65535")
     return port
-
-
-def parse_endpoint(url: str) -> tuple[str, int]:
-    """(host, port) of a `udp://HOST:PORT` or `netft://HOST[:PORT]` URL; brackets of an IPv6
-    host are removed. Raises ValueError naming the URL."""
-    for pattern, default_port in ((_ROBOT_RE, None), (_NETFT_RE, NETFT_DEFAULT_PORT)):
-        match = pattern.match(url)
-        if match is None:
-            continue
-        raw_port = match.group("port")
-        port = int(raw_port) if raw_port is not None else default_port
-        assert port is not None
-        return match.group("host").strip("[]"), _port_in_range(port, f"port of {url!r}")
-    raise ValueError(f"{url!r} is not of the form udp://HOST:PORT or netft://HOST[:PORT]")
 
 
 class Settings(BaseSettings):
