@@ -88,9 +88,8 @@ CPU_RESUME_LATENCY = "/sys/devices/system/cpu/cpu{}/power/pm_qos_resume_latency_
 def _hold_cpu_latency(us: int, path: str = CPU_LATENCY_QOS, cpu: int | None = None) -> str:
     """Ask the kernel for at most `us` microseconds of CPU wake-up latency, held until
     `release_realtime` (or the process ends). With 0 the idle CPU stays in cpuidle's polling
-    state: a 1 kHz loop that sleeps 90 % of each period otherwise pays the deepest idle state's
-    exit (on a VM, a halt and a trip through the hypervisor) at every wake-up; measured here
-    it doubled the loop's compute time (docs/architecture.md).
+    state, so a loop that sleeps most of its period does not pay the deepest idle state's exit
+    at every wake-up (figures: docs/benchmarks.md).
 
     With `cpu`, only that CPU's resume latency is set (sysfs, "n/a" = poll, restored on
     release): the other CPUs keep halting when idle (on a VM, a polling vCPU is a busy one
