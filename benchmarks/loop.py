@@ -161,7 +161,7 @@ def start_controller(
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
-    from controller.channel import ChannelError
+    from controller.channel import ChannelError, CommandRefused
     from controller.conditions import library
     from controller.stream import stream_name
 
@@ -226,10 +226,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                         model=str(model),
                     )
                     trials += 1
-                except ChannelError as exc:
+                except CommandRefused:
                     # a safety stop or a robot fault since the status: reset, arm again
-                    if "not ready" not in str(exc) and "reset it first" not in str(exc):
-                        raise
                     refused += 1
                     with contextlib.suppress(ChannelError):
                         client.request("reset")

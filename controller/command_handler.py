@@ -24,6 +24,7 @@ from controller import __version__
 from controller.conditions import Condition
 from controller.config import ControllerConfig
 from controller.drivers.base import RobotDriver, RobotState
+from controller.errors import InputError, PhrilabError
 from controller.fault_state import FaultState, Finish
 from controller.loop import ControlLoop
 from controller.publisher import Publisher
@@ -38,6 +39,7 @@ from controller.wire.commands import (
     CommandBusy,
     CommandError,
     CommandInternal,
+    CommandInvalid,
     CommandRefused,
     EmptyResult,
     EndRequest,
@@ -203,6 +205,10 @@ class CommandHandler:
             self.publisher.event(EventKind.COMMAND, text=str(kind))
         except CommandError as exc:
             req.error = exc
+        except InputError as exc:  # a bad value found deeper down
+            req.error = CommandInvalid(str(exc))
+        except PhrilabError as exc:
+            req.error = CommandRefused(str(exc))
         except Exception as exc:  # a command bug must not stop the loop
             req.error = CommandInternal(f"internal error applying {kind}: {exc!r}")
             self.publisher.event(EventKind.FAULT, text=str(req.error))

@@ -160,7 +160,8 @@ class ArmRequest(Request, tag="arm", kw_only=True):
     @property
     def surface_m(self) -> float | None:
         """The calibrated surface position, m; None to detect it."""
-        return self.surface_x_m if isinstance(self.surface_x_m, float) else None
+        surface = self.surface_x_m
+        return None if surface is None or surface == "detect" else float(surface)
 
     @property
     def resolved_source(self) -> Source:

@@ -48,9 +48,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--time-scale", type=float, help=f"sim robot: run faster; {_D.time_scale:g}"
     )
-    parser.add_argument("--sim-material", help=f"{_D.sim.material}")
+    parser.add_argument("--sim-material", help=f"material name or file; {_D.sim.material}")
     parser.add_argument("--sim-participant", help=f"population or fast; {_D.sim.participant}")
-    parser.add_argument("--sim-seed", type=int, help=f"{_D.sim.seed}")
+    parser.add_argument("--sim-seed", type=int, help=f"participant draw; {_D.sim.seed}")
     parser.add_argument(
         "--sim-surface", type=float, help=f"surface distance, m; {_D.sim.surface_m:g}"
     )
