@@ -436,7 +436,7 @@ def _stability_inputs(
     points = []
     for snap in context.conditions:
         cond = parse_condition(snap, where=f"protocol condition {snap.get('name')!r}")
-        m, b, alpha = cond.stable
+        m, b, alpha = cond.in_contact
         points.append((cond.name, float(m), float(b), float(alpha)))
     material = context.material
     if material:

@@ -118,6 +118,12 @@ class Condition:
         """(m, b, alpha) at the start of a trial (Idle, or the start of a distance schedule)."""
         return (self.m[0], self.b[0], self.alpha[0])
 
+    @property
+    def in_contact(self) -> tuple[float, float, float]:
+        """(m, b, alpha) while drilling (Contact, or a distance schedule at the surface): the
+        setting the Contact-phase stability map places the condition at."""
+        return (self.m[-1], self.b[-1], self.alpha[-1])
+
     def to_dict(self) -> dict[str, Any]:
         """The canonical snapshot (what a protocol, a trial log and the status store): every
         parameter spelled out as its schedule's table, and every field that `parse_condition`

@@ -246,3 +246,10 @@ def test_cli_check(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1
     assert err[0].startswith("phrilab conditions: error:") and ".m: m must be > 0" in err[0]
+
+
+def test_in_contact_is_the_drilling_setting_of_every_schedule() -> None:
+    lib = library()
+    assert lib["C1"].in_contact == (50.0, 400.0, 1.0)  # fixed
+    assert lib["C3"].in_contact == (50.0, 400.0, 0.85)  # subtask: the Contact column
+    assert lib["T2"].in_contact == (69.0, 711.0, 0.85)  # distance: at the surface
