@@ -185,7 +185,7 @@ def _start_franka(tmp: Path, started: list[Any]) -> tuple[str, list[str]]:
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
-    from controller.channel import ChannelError
+    from controller.channel import ChannelError, CommandRefused
     from controller.conditions import library
     from controller.stream import stream_name
 
@@ -256,10 +256,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                         model=str(model),
                     )
                     trials += 1
-                except ChannelError as exc:
+                except CommandRefused as exc:
                     # a safety stop or a robot fault since the status: reset, arm again
-                    if "not ready" not in str(exc) and "reset it first" not in str(exc):
-                        raise
                     refused += 1
                     last_refusal = str(exc)
                     with contextlib.suppress(ChannelError):

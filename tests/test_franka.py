@@ -108,7 +108,7 @@ def test_bad_franka_configs_name_the_field(change: dict[str, Any], words: str) -
 
 
 def test_the_controller_wants_1khz_and_real_forces_for_a_franka(tmp_path: Path) -> None:
-    with pytest.raises(InputError, match="rate: the Franka robot runs at 1000 Hz"):
+    with pytest.raises(InputError, match="rate_hz: the Franka robot runs at 1000 Hz"):
         ControllerConfig(tmp_path, robot="franka://127.0.0.1", sensors="netft://a,b").validate()
     with pytest.raises(InputError, match="sensors: a Franka robot needs --sensors netft"):
         ControllerConfig(tmp_path, robot="franka://127.0.0.1", rate_hz=1000.0).validate()

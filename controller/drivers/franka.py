@@ -54,6 +54,7 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any, Final, Literal
 from urllib.parse import parse_qsl
@@ -282,7 +283,7 @@ class FrankaStats:
     waits_without_gil: bool = False  # libfranka's state socket found (see _state_ready)
     last_fault: str = ""
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, int | float | bool | str]:
         return asdict(self)
 
 
@@ -337,6 +338,14 @@ class FrankaRobot(RobotDriver):
     @property
     def state_timeout_s(self) -> float:
         return self.config.state_timeout_s
+
+    @property
+    def reconnects_on_reset(self) -> bool:
+        return True  # a lost libfranka connection is re-opened only on the operator's reset
+
+    def link_stats(self) -> Mapping[str, int | float | bool | str]:
+        """The robot thread's counts since connect() (FrankaStats)."""
+        return self.stats.as_dict()
 
     @property
     def connected(self) -> bool:
