@@ -39,9 +39,10 @@ from typing import TYPE_CHECKING, Any, Final
 import numpy as np
 
 from controller.errors import InputError
-from controller.stream import StreamError, StreamReader, stream_name
-from controller.subtask import NAMES
-from controller.wire import PHASE, EventKind, TrialPhase, decode_text
+from controller.stream import StreamError, stream_name
+from controller.subtask import name as subtask_name
+from controller.wire import PHASE, EventKind, decode_text, phase_label
+from server.follower import StreamFollower
 
 if TYPE_CHECKING:  # viser is imported by LiveView.start(), never at import time
     import viser
@@ -59,10 +60,6 @@ WINDOW_MAX_S: Final = 30
 WINDOW_DEFAULT_S: Final = 10
 UPDATE_HZ: Final = 25.0
 """Plot pushes per second (the issue asks for at least 20)."""
-RETRY_S: Final = 0.5
-"""How often to look for the controller's stream while there is none."""
-ALIVE_TIMEOUT_S: Final = 0.5
-"""A writer whose heartbeat is older than this counts as offline."""
 EVENTS_SHOWN: Final = 6
 PANEL_PERIOD_S: Final = 0.5
 """The panel's numbers are refreshed this often; a new trial, phase or label at once."""
@@ -381,80 +378,7 @@ PLOTS: Final = (
 )
 
 
-# --- the stream, across controller restarts -------------------------------------------------
-
-
-class StreamFollower:
-    """One StreamReader kept attached to a stream across controller restarts.
-
-    `poll()` once per tick: it drops a reader whose segment was closed, removed or replaced
-    (a new controller took the name) and attaches to the current segment, retrying every
-    retry_s while there is none. `online` is an attached reader whose writer is alive.
-    """
-
-    def __init__(
-        self,
-        name: str,
-        *,
-        retry_s: float = RETRY_S,
-        alive_timeout_s: float = ALIVE_TIMEOUT_S,
-        start: str = "oldest",
-    ) -> None:
-        self.name = name
-        self.retry_s = retry_s
-        self.alive_timeout_s = alive_timeout_s
-        self.start = start
-        self.reader: StreamReader | None = None
-        self.attaches = 0
-        self.reason = "not attached yet"
-        self._next_try = 0.0
-
-    def poll(self, now: float) -> bool:
-        """Attach or reattach if needed; True when this call attached to a new segment."""
-        if self.reader is not None and self.reader.replaced:
-            self.reader.close()
-            self.reader = None
-            self.reason = "the controller stopped or restarted"
-            self._next_try = now
-        if self.reader is None and now >= self._next_try:
-            try:
-                self.reader = StreamReader(self.name, start=self.start)  # type: ignore[arg-type]
-            except StreamError as exc:
-                self.reason = str(exc)
-                self._next_try = now + self.retry_s
-                return False
-            self.attaches += 1
-            return True
-        return False
-
-    @property
-    def online(self) -> bool:
-        r = self.reader
-        if r is None:
-            return False
-        if r.writer_alive(self.alive_timeout_s):
-            return True
-        self.reason = f"no heartbeat from the controller for {r.heartbeat_age_s():.1f} s"
-        return False
-
-    def close(self) -> None:
-        if self.reader is not None:
-            self.reader.close()
-            self.reader = None
-
-
 # --- the panel ------------------------------------------------------------------------------
-
-
-def _phase_name(code: int) -> str:
-    try:
-        return TrialPhase(code).name.lower()
-    except ValueError:
-        return f"phase {code}"
-
-
-def _subtask_name(code: int) -> str:
-    return NAMES[code] if 0 <= code < len(NAMES) else "unknown"
 
 
 def panel_markdown(
@@ -480,7 +404,8 @@ def panel_markdown(
     else:
         lines.append(f"**Controller offline**: {reason or 'no stream'}")
     trial = int(newest["trial_id"]) if newest is not None else st.get("trial_id", 0)
-    phase = _phase_name(int(newest["phase"])) if newest is not None else st.get("phase", "?")
+    code = int(newest["phase"]) if newest is not None else None
+    phase = st.get("phase", "?") if code is None else phase_label(code) or f"phase {code}"
     cond = st.get("condition", "?")
     lines.append(f"**Trial** {trial or '-'} · **Condition** {cond} · **Phase** {phase}")
     desc = (st.get("condition_snapshot") or {}).get("description")
@@ -491,8 +416,8 @@ def panel_markdown(
         depth = float(newest["depth_m"]) * 1e3
         tgt = f" / {target * 1e3:.1f}" if isinstance(target, int | float) else ""
         lines.append(
-            f"**Subtask** {_subtask_name(int(newest['label']))} "
-            f"(raw {_subtask_name(int(newest['raw_label']))}) · "
+            f"**Subtask** {subtask_name(int(newest['label']))} "
+            f"(raw {subtask_name(int(newest['raw_label']))}) · "
             f"**Depth** {depth:.1f}{tgt} mm · x {float(newest['x_m']) * 1e3:.1f} mm"
         )
     safety = st.get("safety") or {}
@@ -515,9 +440,9 @@ def event_line(ev: np.void) -> str:
     code = int(ev["code"])
     text = decode_text(bytes(ev["text"]))
     if kind == EventKind.PHASE:
-        what = f"phase → {text or _phase_name(code)}"
+        what = f"phase → {text or phase_label(code) or f'phase {code}'}"
     elif kind == EventKind.LABEL:
-        what = f"label → {_subtask_name(code)}"
+        what = f"label → {subtask_name(code)}"
     else:
         name = EventKind(kind).name.lower() if kind in EventKind._value2member_map_ else "event"
         what = f"{name}: {text}" if text else name
@@ -886,7 +811,7 @@ class LiveView:
 
     def _tick(self, now: float) -> None:
         follower = self._follower
-        if follower.poll(now):  # a new controller: a new clock, so start over
+        if follower.poll(now).attached:  # a new controller: a new clock, so start over
             self._status = None
             self._buffer.clear()
             self._events.clear()
@@ -948,7 +873,7 @@ class LiveView:
         if label != sc.label:
             sc.label = label
             sc.body.color = SUBTASK_RGB.get(label, UNKNOWN_RGB)
-            sc.tag.text = _subtask_name(label)
+            sc.tag.text = subtask_name(label)
         # The surface is where the bit went in (x - depth); the hole is this trial's deepest.
         inside = recs["depth_m"] > 0
         if inside.any():
