@@ -6,7 +6,8 @@
 - `SessionDep`: a database session for this request (closed afterwards; uncommitted work is
   rolled back, so a failing handler leaves no half-written rows).
 - `OperatorDep`: the operator token check (`Authorization: Bearer TOKEN`, constant-time).
-- `StationDep`, `ManagerDep`: the app's Station and its ExperimentManager.
+- `StationDep`: the app's Station; `SessionServiceDep`, `TrialServiceDep`,
+  `ControllerCommandsDep`: its services.
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import Session
 
-from server.app import Station
-from server.manager import ExperimentManager
+from server.controller_commands import ControllerCommands
+from server.session_service import SessionService
+from server.station import Station
+from server.trial_service import TrialService
 
 BEARER = "bearer"
 
@@ -34,8 +37,16 @@ def get_db(station: Annotated[Station, Depends(get_station)]) -> Iterator[Sessio
         yield session
 
 
-def get_manager(station: Annotated[Station, Depends(get_station)]) -> ExperimentManager:
-    return station.manager
+def get_session_service(station: Annotated[Station, Depends(get_station)]) -> SessionService:
+    return station.session_service
+
+
+def get_trial_service(station: Annotated[Station, Depends(get_station)]) -> TrialService:
+    return station.trial_service
+
+
+def get_commands(station: Annotated[Station, Depends(get_station)]) -> ControllerCommands:
+    return station.commands
 
 
 def token_matches(given: str | None, expected: str) -> bool:
@@ -69,5 +80,7 @@ def require_operator(request: Request) -> None:
 
 StationDep = Annotated[Station, Depends(get_station)]
 SessionDep = Annotated[Session, Depends(get_db)]
-ManagerDep = Annotated[ExperimentManager, Depends(get_manager)]
+SessionServiceDep = Annotated[SessionService, Depends(get_session_service)]
+TrialServiceDep = Annotated[TrialService, Depends(get_trial_service)]
+ControllerCommandsDep = Annotated[ControllerCommands, Depends(get_commands)]
 OperatorDep = Annotated[None, Depends(require_operator)]

@@ -33,7 +33,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -58,6 +57,7 @@ from server.models import (
     Trial,
     TrialStatus,
 )
+from server.onsets import seq_at
 from server.orders import OrderPolicy
 from server.samples import append_samples
 
@@ -73,10 +73,6 @@ STATUS_FROM_OUTCOME: Final = {
 
 STATION: Final = "simulation"
 """`sessions.station` of imported studies."""
-
-_ONSET_TOLERANCE_S: Final = 1e-6
-"""A record counts as at/after an onset if its t_s is no more than this before it (float
-sums make 0.548 come out as 0.5480000000000004)."""
 
 
 @dataclass(frozen=True)
@@ -456,13 +452,11 @@ def _truth_labels(tf: TrialFile, entry: StudyTrial, version: str) -> list[Label]
     """The simulation's true onsets: `onset_t_s` the plant's time, `onset_seq` the first
     record at or after it."""
     labels = []
-    t_s = tf.records["t_s"]
     for subtask in (Subtask.DRIVING, Subtask.CONTACT):
         onset = _finite(entry.onsets_s.get(subtask.value))
         if onset is None:
             continue  # never reached (e.g. an aborted trial)
-        i = int(np.searchsorted(t_s, onset - _ONSET_TOLERANCE_S))
-        seq = int(tf.records["seq"][i]) if i < len(t_s) else None
+        seq = seq_at(tf.records, onset)
         labels.append(
             Label(
                 subtask=subtask,

@@ -146,6 +146,12 @@ class TrialStatus(StrEnum):
         return self in (TrialStatus.COMPLETED, TrialStatus.ABORTED, TrialStatus.FAULTED)
 
 
+ACTIVE_SESSION = (SessionStatus.RUNNING, SessionStatus.PAUSED)
+"""A session under way on its station (at most one per station)."""
+UNFINISHED_TRIAL = (TrialStatus.ARMED, TrialStatus.RUNNING)
+"""A trial the controller has been given and not finished (at most one per station)."""
+
+
 class Subtask(StrEnum):
     """Subtasks whose onset a label marks (Idle is what precedes Driving)."""
 

@@ -19,7 +19,6 @@ delivers messages from any thread to every WebSocket client on the server's even
 from __future__ import annotations
 
 import asyncio
-import json
 import threading
 import time
 from collections import deque
@@ -30,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from controller.wire import STOPPING_FLAGS, TrialPhase
+from controller.wire import STOPPING_FLAGS, TrialPhase, phase_label
+from server.messages import Prompt, ServerMessage, to_json
 
 PROGRESS_PERIOD_S = 0.033
 """Depth updates during Contact at most this often, s (about 30 per second)."""
@@ -128,17 +128,10 @@ def prompt_for(inputs: PromptInputs) -> dict[str, Any]:
         "progress": progress,
         "depth_mm": round(max(0.0, inputs.depth_m) * 1e3, 2) if progress is not None else None,
         "target_mm": round(inputs.target_depth_m * 1e3, 2),
-        "phase": _phase_name(phase),
+        "phase": phase_label(phase),
         "label": inputs.label,
         "trial": {"number": inputs.trial_number, "of": inputs.n_trials} if of else None,
     }
-
-
-def _phase_name(phase: int) -> str | None:
-    try:
-        return TrialPhase(phase).name.lower()
-    except ValueError:
-        return None
 
 
 def _trial_of(inputs: PromptInputs) -> str | None:
@@ -178,7 +171,7 @@ class Subscription:
 
 
 class BroadcastHub:
-    """Fan-out of JSON messages to WebSocket clients; `publish` is safe from any thread."""
+    """Fan-out of messages to WebSocket clients; `publish` is safe from any thread."""
 
     def __init__(self, *, latest_only: bool = False, max_queue: int = 2000) -> None:
         self.latest_only = latest_only
@@ -194,7 +187,7 @@ class BroadcastHub:
     def clients(self) -> int:
         return len(self._subs)
 
-    def publish(self, message: dict[str, Any]) -> None:
+    def publish(self, message: ServerMessage) -> None:
         loop = self._loop
         if loop is None or loop.is_closed():
             return
@@ -210,32 +203,24 @@ class BroadcastHub:
             except RuntimeError:  # the loop closed meanwhile (shutdown)
                 pass
 
-    def _deliver(self, message: dict[str, Any]) -> None:
-        if "published_mono_ns" in message:
-            message = {**message, "published_mono_ns": time.monotonic_ns()}
-        text = json.dumps(message, default=_json_default, allow_nan=False)
+    def _deliver(self, message: ServerMessage) -> None:
+        if isinstance(message, Prompt):  # when the event loop got to it: the latency figures
+            message = message.model_copy(update={"published_mono_ns": time.monotonic_ns()})
+        text = to_json(message)
         self.published += 1
         for sub in self._subs:
             sub.put(text)
 
-    def subscribe(self, first: dict[str, Any] | None = None) -> Subscription:
+    def subscribe(self, first: ServerMessage | None = None) -> Subscription:
         """A new inbox (event loop only), with `first` already in it."""
         sub = Subscription(self.latest_only, self.max_queue)
         if first is not None:
-            sub.put(json.dumps(first, default=_json_default, allow_nan=False))
+            sub.put(to_json(first))
         self._subs.add(sub)
         return sub
 
     def unsubscribe(self, sub: Subscription) -> None:
         self._subs.discard(sub)
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if hasattr(value, "isoformat"):
-        return value.isoformat()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 class PromptHub:
@@ -244,27 +229,26 @@ class PromptHub:
     def __init__(
         self,
         hub: BroadcastHub | None = None,
-        on_screen: Callable[[dict[str, Any]], None] | None = None,
+        on_screen: Callable[[Prompt], None] | None = None,
     ) -> None:
         self.hub = hub or BroadcastHub(latest_only=True)
-        self.mirrors: list[Callable[[dict[str, Any]], None]] = []
+        self.mirrors: list[Callable[[Prompt], None]] = []
         """Called with every message too (the operator console's prompt mirror)."""
         self._on_screen = on_screen or (lambda message: None)
         self._lock = threading.Lock()
         self._inputs = PromptInputs()
-        self._message: dict[str, Any] = {}
         self._id = 0
         self._last_progress_at = 0.0
         self._latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._sent: deque[tuple[int, int | None]] = deque(maxlen=256)  # (id, event_mono_ns)
-        self._message = {"type": "prompt", "id": 0, **prompt_for(self._inputs), "cause": "start"}
+        self._message = Prompt(id=0, **prompt_for(self._inputs), cause="start")
 
     @property
     def inputs(self) -> PromptInputs:
         return self._inputs
 
     @property
-    def current(self) -> dict[str, Any]:
+    def current(self) -> Prompt:
         return self._message
 
     def update(
@@ -274,7 +258,7 @@ class PromptHub:
         event_mono_ns: int | None = None,
         detected_mono_ns: int | None = None,
         **changes: Any,
-    ) -> dict[str, Any] | None:
+    ) -> Prompt | None:
         """Change some inputs; publish and return the message if the prompt changed."""
         with self._lock:
             if "depth_m" in changes:  # the bar shows the deepest point so far: it never shrinks
@@ -285,32 +269,35 @@ class PromptHub:
             self._inputs = inputs
             prompt = prompt_for(inputs)
             old = self._message
-            same_screen = old and all(
-                old.get(k) == prompt[k] for k in ("screen", "title", "trial", "target_mm")
+            old_trial = old.trial.model_dump() if old.trial is not None else None
+            same_screen = (old.screen, old.title, old_trial, old.target_mm) == (
+                prompt["screen"],
+                prompt["title"],
+                prompt["trial"],
+                prompt["target_mm"],
             )
             if same_screen:
-                if prompt["progress"] is None or old.get("progress") is None:
-                    if old.get("detail") == prompt["detail"]:
+                if prompt["progress"] is None or old.progress is None:
+                    if old.detail == prompt["detail"]:
                         return None
                 else:
                     now = time.monotonic()
-                    moved = abs(prompt["progress"] - old["progress"]) >= PROGRESS_STEP
-                    full = prompt["progress"] >= 1.0 and old["progress"] < 1.0
+                    moved = abs(prompt["progress"] - old.progress) >= PROGRESS_STEP
+                    full = prompt["progress"] >= 1.0 and old.progress < 1.0
                     if not (moved or full) or (
                         now - self._last_progress_at < PROGRESS_PERIOD_S and not full
                     ):
                         return None
             self._id += 1
             self._last_progress_at = time.monotonic()
-            message = {
-                "type": "prompt",
-                "id": self._id,
+            message = Prompt(
+                id=self._id,
                 **prompt,
-                "cause": cause,
-                "event_mono_ns": event_mono_ns,
-                "detected_mono_ns": detected_mono_ns,
-                "published_mono_ns": time.monotonic_ns(),
-            }
+                cause=cause,
+                event_mono_ns=event_mono_ns,
+                detected_mono_ns=detected_mono_ns,
+                published_mono_ns=time.monotonic_ns(),
+            )
             self._message = message
             self._sent.append((self._id, event_mono_ns))
         self.hub.publish(message)
@@ -337,7 +324,7 @@ class PromptHub:
         return {
             "clients": self.hub.clients,
             "messages": self._id,
-            "current": self._message,
+            "current": self._message.model_dump(),
             "ack_latency_ms": None
             if lat is None
             else {

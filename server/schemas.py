@@ -14,9 +14,20 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import (
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    SerializerFunctionWrapHandler,
+    Strict,
+    StringConstraints,
+    Tag,
+    model_serializer,
+)
 
-from server.models import Handedness, SessionStatus, Sex, TrialStatus
+from server.models import Handedness, SessionStatus, Sex, Subtask, TrialStatus
 from server.orders import MAX_SEED, OrderPolicy
 
 ParticipantCode = Annotated[
@@ -87,10 +98,100 @@ class ParticipantsPublic(BaseModel):
 # ---------------------------------------------------------------------------- conditions
 
 
+Number = Annotated[float, Strict()]
+"""A JSON number (an integer too; never a string or a boolean)."""
+ParameterIn = Number | dict[str, Any] | list[Any]
+"""A parameter as a condition file spells it: a number, an {idle, driving, contact} table
+(subtask schedule) or an [at start, at contact] pair (distance schedule). Its values (m, b >
+0; 0 < alpha <= 1, and 1 for ioac) are checked by controller.conditions.parse_condition,
+whose errors name the field (`condition 'x'.b.driving: expected a number`)."""
+Controller = Literal["ioac", "foac"]
+"""Integer- or fractional-order admittance controller (controller.conditions.CONTROLLERS)."""
+Schedule = Literal["fixed", "subtask", "distance"]
+"""How m, b and alpha change during a trial (controller.conditions.SCHEDULES)."""
+Ramp = Literal["linear", "parabolic", "minimum-jerk"]
+"""Shape of a parameter change over t_w (controller.conditions.RAMPS)."""
+
+
+class ConditionSpec(_Body):
+    """An inline admittance condition (docs/conditions.md); a field left out takes the
+    condition file's default."""
+
+    name: Annotated[str, StringConstraints(min_length=1)]
+    description: str | None = None
+    controller: Controller
+    schedule: Schedule | None = None
+    """Default `fixed`."""
+    m: ParameterIn
+    """Virtual mass, kg s^(alpha-1)."""
+    b: ParameterIn
+    """Damping, N s/m."""
+    alpha: ParameterIn | None = None
+    """Fractional order, default 1."""
+    t_w_s: Number | None = None
+    """Ramp time of a parameter change, s (default 0.2)."""
+    ramp: Ramp | None = None
+    """Default `linear`."""
+
+    def fields(self) -> dict[str, Any]:
+        """The fields as given (what controller.conditions.parse_condition reads)."""
+        return self.model_dump(exclude_unset=True)
+
+
+def _condition_kind(value: Any) -> str:
+    return "name" if isinstance(value, str) else "inline"
+
+
+ConditionRef = Annotated[
+    Annotated[str, Tag("name")] | Annotated[ConditionSpec, Tag("inline")],
+    Discriminator(_condition_kind),
+]
+"""A library condition's name ("C2") or a full inline condition."""
+
+
+class SubtaskValues(BaseModel):
+    """One value per processed subtask."""
+
+    idle: float
+    driving: float
+    contact: float
+
+
+Parameter = float | SubtaskValues | tuple[float, float]
+"""A fixed value, a value per subtask, or an [at start, at contact] pair."""
+
+
+class ConditionSnapshot(BaseModel):
+    """A condition with every parameter spelled out (`Condition.to_dict()`: what a protocol
+    stores and the controller is armed with)."""
+
+    name: str
+    controller: Controller
+    schedule: Schedule
+    m: Parameter
+    """Virtual mass, kg s^(alpha-1)."""
+    b: Parameter
+    """Damping, N s/m."""
+    alpha: Parameter
+    t_w_s: float | None = None
+    """Ramp time of a parameter change, s (subtask schedules)."""
+    ramp: Ramp | None = None
+    """Subtask schedules."""
+    description: str | None = None
+
+    @model_serializer(mode="wrap")
+    def _as_stored(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data: dict[str, Any] = handler(self)
+        for key in ("t_w_s", "ramp", "description"):  # present only where the snapshot has them
+            if data.get(key) is None:
+                data.pop(key, None)
+        return data
+
+
 class ConditionsPublic(BaseModel):
     """The condition library: canonical snapshots (every parameter spelled out)."""
 
-    data: list[dict[str, Any]]
+    data: list[ConditionSnapshot]
     count: int
 
 
@@ -100,7 +201,7 @@ class ConditionsPublic(BaseModel):
 class ProtocolCreate(_Body):
     name: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=128)]
     description: Notes | None = None
-    conditions: Annotated[list[str | dict[str, Any]], Field(min_length=1, max_length=32)]
+    conditions: Annotated[list[ConditionRef], Field(min_length=1, max_length=32)]
     """Each a library condition's name ("C2") or a full inline condition (validated)."""
     repetitions: Annotated[int, Field(ge=1, le=100)] = 4
     order_policy: OrderPolicy = OrderPolicy.SHARED
@@ -118,9 +219,7 @@ class ProtocolUpdate(_Body):
         | None
     ) = None
     description: Notes | None = None
-    conditions: Annotated[list[str | dict[str, Any]], Field(min_length=1, max_length=32)] | None = (
-        None
-    )
+    conditions: Annotated[list[ConditionRef], Field(min_length=1, max_length=32)] | None = None
     repetitions: Annotated[int, Field(ge=1, le=100)] | None = None
     order_policy: OrderPolicy | None = None
     seed: Annotated[int, Field(ge=0, le=MAX_SEED)] | None = None
@@ -132,6 +231,7 @@ class ProtocolPublic(_Public):
     name: str
     description: str | None
     conditions: list[dict[str, Any]]
+    """The stored snapshots (ConditionSnapshot's fields; kept as stored)."""
     repetitions: int
     order_policy: OrderPolicy
     seed: int
@@ -246,6 +346,51 @@ class TrialUpdate(_Body):
     invalid_reason: Reason | None = None
 
 
+class LabelCreate(_Body):
+    """A researcher's onset of one subtask, on the trial's controller clock."""
+
+    subtask: Subtask
+    onset_t_s: Annotated[float, Field(allow_inf_nan=False, description="s (records' t_s)")]
+    author: Annotated[str, StringConstraints(strip_whitespace=True, max_length=128)] | None = None
+    """Who set it (initials); default `operator`."""
+    note: Annotated[str, StringConstraints(max_length=2000)] | None = None
+
+
+class TrialLabels(BaseModel):
+    trial_id: int
+    t_first_s: float | None
+    """Time of the trial's first and last stored record, s (None without samples)."""
+    t_last_s: float | None
+    labels: list[LabelPublic]
+    """Every label of the trial, oldest first."""
+    best: dict[str, LabelPublic]
+    """The label that counts for each subtask that has one (`driving`, `contact`)."""
+
+
+class AutoLabels(BaseModel):
+    trial_id: int
+    suggested: dict[str, float | None]
+    """The suggested onsets, s: `driving`, `contact` (None where none was found)."""
+    created: list[LabelPublic]
+    replaced: int
+    """Earlier auto labels of the trial removed."""
+    labels: TrialLabels
+
+
+class TrialMetricsPublic(BaseModel):
+    trial_id: int
+    metrics: dict[str, float]
+    """`analysis.metrics.TrialMetrics.to_dict()`: keys carry their units."""
+    units: dict[str, str]
+    onsets: dict[str, float]
+    """`driving`, `contact` (the best labels) and `target` (RETRACT appeared), s."""
+    sources: dict[str, str]
+    """Source of the Driving and Contact onsets used (manual, truth or auto)."""
+    label_ids: dict[str, int]
+    n_samples: int
+    """Records analysed (the trial's start up to the target)."""
+
+
 class SamplesPublic(BaseModel):
     """Columns of a trial's stored records (decimated to at most `max_points`)."""
 
@@ -329,6 +474,58 @@ class SessionsPublic(BaseModel):
 
 class SessionDetail(SessionPublic):
     trials: list[TrialPublic]
+
+
+# ---------------------------------------------------------------------------- models
+
+
+class ModelHeader(BaseModel):
+    """What the model file says of itself (controller.mlp: its header, as the controller
+    reads it)."""
+
+    model: str
+    sha256: str
+    window: int
+    """Samples per classifier window."""
+    rate_hz: float
+    """Loop rate the model was trained for, Hz."""
+    fingerprint: str | None
+    """Training-data fingerprint."""
+    classes: Any
+    features: Any
+    training: Any
+    created: Any
+    software_version: Any
+
+
+class ModelPublic(BaseModel):
+    """A registered classifier model (without its bytes: GET /api/models/{id}/file)."""
+
+    id: int
+    name: str
+    sha256: str
+    """SHA-256 of the file, hex."""
+    n_bytes: int
+    active: bool
+    """The model new trials are armed with (at most one)."""
+    created_at: datetime
+    activated_at: datetime | None
+    metrics: dict[str, Any] | None
+    """Validation metrics from the file's header."""
+    training_fingerprint: str | None
+    notes: str | None
+    header: ModelHeader
+
+
+class ModelsPublic(BaseModel):
+    data: list[ModelPublic]
+    count: int
+    active_id: int | None
+
+
+class ActiveModel(BaseModel):
+    active_id: int | None
+    """The active model's id (None: trials use the simulation's truth or the rules)."""
 
 
 # ---------------------------------------------------------------------------- controller

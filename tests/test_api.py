@@ -29,8 +29,9 @@ def app_client(engine: Any, db_url: str, tmp_path: Path) -> Iterator[Any]:
         warnings.simplefilter("ignore")
         from fastapi.testclient import TestClient
 
-    from server.app import ServerOptions, create_app
+    from server.app import create_app
     from server.settings import get_settings
+    from server.station import ServerOptions
 
     settings = get_settings(
         data_dir=tmp_path / "data",
@@ -536,7 +537,7 @@ def _next(ws: Any, kind: str, where: Any = None, limit: int = 200) -> dict[str, 
 
 
 def test_json_safe_turns_non_finite_numbers_into_null() -> None:
-    from server.app import json_safe
+    from server.messages import json_safe
 
     doc = {"a": float("nan"), "b": [1.5, float("inf"), {"c": -float("inf")}], "d": "x", "e": 2}
     assert json_safe(doc) == {"a": None, "b": [1.5, None, {"c": None}], "d": "x", "e": 2}

@@ -53,8 +53,9 @@ class Station:
 
 @pytest.fixture
 def station(engine: Engine, db_url: str, study: Path, tmp_path: Path) -> Iterator[Station]:
-    from server.app import ServerOptions, create_app
+    from server.app import create_app
     from server.settings import get_settings
+    from server.station import ServerOptions
 
     result = import_study(engine, study)
     settings = get_settings(data_dir=tmp_path / "data", database_url=db_url, operator_token=TOKEN)

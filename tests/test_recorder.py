@@ -24,7 +24,6 @@ from controller.stream import StreamWriter, stream_name
 from controller.trialfile import TrialWriter
 from controller.triallog import log_path
 from controller.wire import EVENT_DTYPE, EventKind, TrialPhase, empty_records, encode_text
-from server import recorder as recorder_module
 from server.db import make_sessionmaker
 from server.models import (
     Event,
@@ -37,7 +36,15 @@ from server.models import (
     TrialStatus,
 )
 from server.models import EventKind as DbEventKind
-from server.recorder import GAP_REASON, PhaseChange, Recorder, RecorderListener, truth_onset
+from server.recorder import (
+    GAP_REASON,
+    PhaseChange,
+    Recorder,
+    RecorderListener,
+    routing,
+    trial_logs,
+    truth_onset,
+)
 from server.samples import append_samples, load_samples, sample_gaps
 
 FIRST_SEQ = 1000
@@ -304,7 +311,7 @@ def test_a_trial_finishes_only_once_its_late_phase_event_is_in(
     """The controller publishes a cycle's record before its events, and the reader may see
     them a poll apart: the trial's last record waits for its phase event (the reason, and a
     finished trial has its events stored)."""
-    monkeypatch.setattr(recorder_module, "FINISH_WAIT_S", 30.0)
+    monkeypatch.setattr(routing, "FINISH_WAIT_S", 30.0)
     w = writer()
     recorder = make_recorder()
     recorder.start()
@@ -340,7 +347,7 @@ def test_a_trial_whose_phase_event_never_comes_finishes_after_the_wait(
     make_recorder: Callable[..., Recorder],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setattr(recorder_module, "FINISH_WAIT_S", 0.3)
+    monkeypatch.setattr(routing, "FINISH_WAIT_S", 0.3)
     w = writer()
     recorder = make_recorder()
     recorder.start()
@@ -429,11 +436,10 @@ def test_recovery_reads_a_growing_log_once(
     reading may be older than the file. What it stores and the outcome it decides come from
     one reading, so a trial is never finished from a later reading with none of its samples
     (seen once in the full suite before the fix)."""
-    from server import recorder as recorder_module
 
     recs = script(trial_id)
     path = write_log(data_dir, trial_id, recs[: DONE_AT + 1], finish=True)
-    real = recorder_module.read_trial
+    real = trial_logs.read_trial
     calls: list[int] = []
 
     def growing(p: Any) -> Any:  # the first reading sees the file before its first flush
@@ -443,7 +449,7 @@ def test_recovery_reads_a_growing_log_once(
             trial.records, trial.trailer = trial.records[:0], {}
         return trial
 
-    monkeypatch.setattr(recorder_module, "read_trial", growing)
+    monkeypatch.setattr(trial_logs, "read_trial", growing)
     make_recorder(recovery_attach_s=0.3).start()
     done = wait_for(lambda: finished(engine, trial_id))
     got = stored(engine, trial_id)

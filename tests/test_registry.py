@@ -49,8 +49,9 @@ def client(engine: Any, db_url: str, tmp_path: Path) -> Iterator[Any]:
         warnings.simplefilter("ignore")
         from fastapi.testclient import TestClient
 
-    from server.app import ServerOptions, create_app
+    from server.app import create_app
     from server.settings import get_settings
+    from server.station import ServerOptions
 
     settings = get_settings(data_dir=tmp_path / "data", database_url=db_url, operator_token=TOKEN)
     app = create_app(settings, ServerOptions(controller=False, station="unit"))

@@ -55,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
         rate_hz=args.rate,
         viser_port=args.viser_port,
     )
-    from server.app import ServeInfo, ServerOptions, serve
+    from server.serve import ServeInfo, serve
+    from server.station import ServerOptions
 
     options = ServerOptions(
         controller=not args.no_controller,

@@ -1,37 +1,39 @@
 """/api/conditions: the shipped condition library, and validation of inline conditions.
 
-GET  /api/conditions                 -> ConditionsPublic (canonical snapshots)
-GET  /api/conditions/{name}          -> one snapshot
-POST /api/conditions/validate  {...} -> the canonical snapshot, or 422 naming the field
+GET  /api/conditions                           -> ConditionsPublic (canonical snapshots)
+GET  /api/conditions/{name}                    -> ConditionSnapshot
+POST /api/conditions/validate  ConditionSpec   -> ConditionSnapshot, or 422 naming the field
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from fastapi import APIRouter
 
-from fastapi import APIRouter, Body
-
-from controller.conditions import library, parse_condition
-from server.manager import NotFound
-from server.schemas import ConditionsPublic
+from controller.conditions import Condition, library, parse_condition
+from server.errors import NotFound
+from server.schemas import ConditionSnapshot, ConditionSpec, ConditionsPublic
 
 router = APIRouter(prefix="/conditions", tags=["conditions"])
 
 
+def snapshot(condition: Condition) -> ConditionSnapshot:
+    return ConditionSnapshot.model_validate(condition.to_dict())
+
+
 @router.get("", response_model=ConditionsPublic)
 def list_conditions() -> ConditionsPublic:
-    data = [c.to_dict() for c in library().values()]
+    data = [snapshot(c) for c in library().values()]
     return ConditionsPublic(data=data, count=len(data))
 
 
-@router.get("/{name}")
-def read_condition(name: str) -> dict[str, Any]:
+@router.get("/{name}", response_model=ConditionSnapshot)
+def read_condition(name: str) -> ConditionSnapshot:
     known = library()
     if name not in known:
         raise NotFound(f"no condition {name!r} in the library ({', '.join(sorted(known))})")
-    return known[name].to_dict()
+    return snapshot(known[name])
 
 
-@router.post("/validate")
-def validate_condition(condition: Annotated[dict[str, Any], Body()]) -> dict[str, Any]:
-    return parse_condition(condition).to_dict()
+@router.post("/validate", response_model=ConditionSnapshot)
+def validate_condition(condition: ConditionSpec) -> ConditionSnapshot:
+    return snapshot(parse_condition(condition.fields()))

@@ -17,8 +17,8 @@ from typing import Any
 from fastapi import APIRouter
 
 from controller import __version__
-from server.deps import ManagerDep, StationDep
-from server.manager import Conflict
+from server.deps import ControllerCommandsDep, StationDep
+from server.errors import Conflict
 from server.schemas import CommandResult, ControllerPublic, EstopBody
 
 public_router = APIRouter(tags=["health"])
@@ -42,19 +42,19 @@ def controller_state(station: StationDep) -> ControllerPublic:
 
 
 @router.post("/estop", response_model=CommandResult)
-def estop(manager: ManagerDep, body: EstopBody | None = None) -> CommandResult:
+def estop(commands: ControllerCommandsDep, body: EstopBody | None = None) -> CommandResult:
     reason = (body or EstopBody()).reason
-    return CommandResult(command="estop", result=manager.controller_command("estop", reason=reason))
+    return CommandResult(command="estop", result=commands.run("estop", reason=reason))
 
 
 @router.post("/reset", response_model=CommandResult)
-def reset(manager: ManagerDep) -> CommandResult:
-    return CommandResult(command="reset", result=manager.controller_command("reset"))
+def reset(commands: ControllerCommandsDep) -> CommandResult:
+    return CommandResult(command="reset", result=commands.run("reset"))
 
 
 @router.post("/tare", response_model=CommandResult)
-def tare(manager: ManagerDep) -> CommandResult:
-    return CommandResult(command="tare", result=manager.controller_command("tare"))
+def tare(commands: ControllerCommandsDep) -> CommandResult:
+    return CommandResult(command="tare", result=commands.run("tare"))
 
 
 @router.post("/restart", response_model=ControllerPublic)

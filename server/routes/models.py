@@ -1,82 +1,73 @@
 """/api/models: the classifier model registry.
 
-    GET    /api/models                      -> {"data": [model], "count", "active_id"}
+    GET    /api/models                      -> ModelsPublic {"data": [model], "count", "active_id"}
     POST   /api/models?name=NAME            body: the model file (application/octet-stream)
-    GET    /api/models/{id}                 -> model (metrics, header, active)
+                                            -> 201 ModelPublic
+    GET    /api/models/{id}                 -> ModelPublic (metrics, header, active)
     GET    /api/models/{id}/file            -> the model file
-    POST   /api/models/{id}/activate        -> model (arming now uses it)
-    POST   /api/models/deactivate           -> no active model (the simulation's truth or rules)
+    POST   /api/models/{id}/activate        -> ModelPublic (arming now uses it)
+    POST   /api/models/deactivate           -> ActiveModel: no active model (the simulation's
+                                               truth or rules)
     DELETE /api/models/{id}                 -> 204 (refused while trials reference it)
 
-A bad or foreign file is 422 with the reason the controller would give; a duplicate is 409.
+A bad or foreign file is 422 with the reason the controller would give; a duplicate is 409;
+a file over MAX_MODEL_BYTES is 413.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
-from sqlalchemy import func, select
 
+from server import crud
 from server.deps import SessionDep
-from server.manager import Conflict, NotFound
-from server.models import ClassifierModel, Trial
-from server.registry import DuplicateModel, activate, deactivate, describe, register_model
+from server.errors import TooLarge
+from server.registry import describe
+from server.schemas import ActiveModel, ModelPublic, ModelsPublic
 
 router = APIRouter(prefix="/models", tags=["models"])
 
 MAX_MODEL_BYTES = 16 << 20
+"""Largest model file accepted, bytes."""
 
 
-def _get(db: SessionDep, model_id: int) -> ClassifierModel:
-    model = db.get(ClassifierModel, model_id)
-    if model is None:
-        raise NotFound(f"no classifier model with id {model_id}")
-    return model
-
-
-@router.get("")
-def list_models(db: SessionDep) -> dict[str, Any]:
-    rows = db.scalars(select(ClassifierModel).order_by(ClassifierModel.id)).all()
-    data = [describe(m) for m in rows]
+@router.get("", response_model=ModelsPublic)
+def list_models(db: SessionDep) -> ModelsPublic:
+    rows = crud.list_models(db)
     active = next((m.id for m in rows if m.active), None)
-    return {"data": data, "count": len(data), "active_id": active}
+    data = [ModelPublic.model_validate(describe(m)) for m in rows]
+    return ModelsPublic(data=data, count=len(data), active_id=active)
 
 
-@router.post("", status_code=201)
+@router.post("", response_model=ModelPublic, status_code=201)
 async def upload_model(
     request: Request,
     db: SessionDep,
     name: str | None = Query(default=None, max_length=128),
     notes: str | None = Query(default=None, max_length=2000),
-) -> dict[str, Any]:
+) -> ModelPublic:
     data = await request.body()
     if len(data) > MAX_MODEL_BYTES:
-        raise Conflict(f"model file too large ({len(data)} bytes, at most {MAX_MODEL_BYTES})")
-    try:
-        row = register_model(db, data, name=name, notes=notes)
-    except DuplicateModel as exc:
-        raise Conflict(str(exc)) from None
-    db.commit()
-    return describe(row)
+        raise TooLarge(f"model file too large ({len(data)} bytes, at most {MAX_MODEL_BYTES})")
+    row = await run_in_threadpool(crud.upload_model, db, data, name=name, notes=notes)
+    return ModelPublic.model_validate(describe(row))
 
 
-@router.post("/deactivate")
-def deactivate_models(db: SessionDep) -> dict[str, Any]:
-    deactivate(db)
-    db.commit()
-    return {"active_id": None}
+@router.post("/deactivate", response_model=ActiveModel)
+def deactivate_models(db: SessionDep) -> ActiveModel:
+    crud.deactivate_models(db)
+    return ActiveModel(active_id=None)
 
 
-@router.get("/{model_id}")
-def read_model(model_id: int, db: SessionDep) -> dict[str, Any]:
-    return describe(_get(db, model_id))
+@router.get("/{model_id}", response_model=ModelPublic)
+def read_model(model_id: int, db: SessionDep) -> ModelPublic:
+    return ModelPublic.model_validate(describe(crud.get_model(db, model_id)))
 
 
 @router.get("/{model_id}/file")
 def model_file(model_id: int, db: SessionDep) -> Response:
-    model = _get(db, model_id)
+    model = crud.get_model(db, model_id)
     return Response(
         model.data,
         media_type="application/octet-stream",
@@ -84,23 +75,12 @@ def model_file(model_id: int, db: SessionDep) -> Response:
     )
 
 
-@router.post("/{model_id}/activate")
-def activate_one(model_id: int, db: SessionDep) -> dict[str, Any]:
-    _get(db, model_id)
-    model = activate(db, model_id)
-    db.commit()
-    db.refresh(model)
-    return describe(model)
+@router.post("/{model_id}/activate", response_model=ModelPublic)
+def activate_one(model_id: int, db: SessionDep) -> ModelPublic:
+    return ModelPublic.model_validate(describe(crud.activate_model(db, model_id)))
 
 
 @router.delete("/{model_id}", status_code=204)
 def delete_model(model_id: int, db: SessionDep) -> Response:
-    model = _get(db, model_id)
-    used = db.scalar(select(func.count()).select_from(Trial).where(Trial.model_id == model.id))
-    if used:
-        raise Conflict(f"model {model.id} is recorded in {used} trial(s): it cannot be deleted")
-    if model.active:
-        raise Conflict(f"model {model.id} is active: activate another or deactivate first")
-    db.delete(model)
-    db.commit()
+    crud.delete_model(db, model_id)
     return Response(status_code=204)

@@ -14,6 +14,7 @@ full, validated snapshot. A protocol is locked once a session uses it.
 from __future__ import annotations
 
 import secrets
+from collections.abc import Sequence
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
@@ -22,10 +23,11 @@ from sqlalchemy import func, select
 from controller.conditions import library, parse_condition
 from controller.errors import InputError
 from server.deps import SessionDep
-from server.manager import Conflict, NotFound
+from server.errors import Conflict, NotFound
 from server.models import PROTOCOL_DESIGN_FIELDS, Protocol, StudySession, completed_participants
 from server.orders import make_order
 from server.schemas import (
+    ConditionSpec,
     OrderPreview,
     ProtocolCreate,
     ProtocolPublic,
@@ -36,7 +38,7 @@ from server.schemas import (
 router = APIRouter(prefix="/protocols", tags=["protocols"])
 
 
-def condition_snapshots(items: list[str | dict[str, Any]]) -> list[dict[str, Any]]:
+def condition_snapshots(items: Sequence[str | ConditionSpec]) -> list[dict[str, Any]]:
     """Full snapshots of library names and inline conditions; InputError naming the item."""
     known = library()
     out: list[dict[str, Any]] = []
@@ -51,7 +53,7 @@ def condition_snapshots(items: list[str | dict[str, Any]]) -> list[dict[str, Any
             out.append(known[name].to_dict())
         else:
             try:
-                out.append(parse_condition(item, where=f"conditions[{i}]").to_dict())
+                out.append(parse_condition(item.fields(), where=f"conditions[{i}]").to_dict())
             except InputError as exc:
                 text = str(exc)
                 raise InputError(
@@ -132,8 +134,8 @@ def update_protocol(protocol_id: int, body: ProtocolUpdate, db: SessionDep) -> P
             f"protocol {protocol.name!r} is locked (a session uses it): cannot change "
             f"{', '.join(design)}; create a new protocol instead"
         )
-    if "conditions" in changes:
-        changes["conditions"] = condition_snapshots(changes["conditions"])
+    if body.conditions is not None:
+        changes["conditions"] = condition_snapshots(body.conditions)
     if "name" in changes and changes["name"] != protocol.name:
         _name_free(db, changes["name"], other_than=protocol_id)
     for key, value in changes.items():

@@ -20,14 +20,8 @@ from fastapi import APIRouter, Query
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import func, select
 
-from server.deps import ManagerDep, SessionDep
-from server.manager import (
-    NotFound,
-    latest_attempts,
-    session_public,
-    session_query,
-    trial_public,
-)
+from server.deps import SessionDep, SessionServiceDep
+from server.errors import NotFound
 from server.models import Event, SessionStatus, StudySession
 from server.schemas import (
     EventPublic,
@@ -39,6 +33,7 @@ from server.schemas import (
     SessionUpdate,
     TrialsPublic,
 )
+from server.views import latest_attempts, session_public, session_query, trial_public
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -65,26 +60,26 @@ def list_sessions(
 
 
 @router.post("", response_model=SessionDetail, status_code=201)
-def create_session(body: SessionCreate, manager: ManagerDep) -> SessionDetail:
-    return manager.create_session(body)
+def create_session(body: SessionCreate, service: SessionServiceDep) -> SessionDetail:
+    return service.create(body)
 
 
 @router.get("/active", response_model=SessionDetail)
-def active_session(manager: ManagerDep) -> SessionDetail:
-    session_id = manager.active_session_id()
+def active_session(service: SessionServiceDep) -> SessionDetail:
+    session_id = service.active_session_id()
     if session_id is None:
         raise NotFound("no session is running or paused on this station")
-    return manager.get_session(session_id)
+    return service.get(session_id)
 
 
 @router.get("/{session_id}", response_model=SessionDetail)
-def read_session(session_id: int, manager: ManagerDep) -> SessionDetail:
-    return manager.get_session(session_id)
+def read_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+    return service.get(session_id)
 
 
 @router.patch("/{session_id}", response_model=SessionDetail)
 def update_session(
-    session_id: int, body: SessionUpdate, db: SessionDep, manager: ManagerDep
+    session_id: int, body: SessionUpdate, db: SessionDep, service: SessionServiceDep
 ) -> SessionDetail:
     session = db.get(StudySession, session_id)
     if session is None:
@@ -92,35 +87,35 @@ def update_session(
     if "notes" in body.model_fields_set:
         session.notes = body.notes
     db.commit()
-    return manager.get_session(session_id)
+    return service.get(session_id)
 
 
 @router.post("/{session_id}/start", response_model=SessionDetail)
-async def start_session(session_id: int, manager: ManagerDep) -> SessionDetail:
-    return await run_in_threadpool(manager.start_session, session_id)
+async def start_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+    return await run_in_threadpool(service.start, session_id)
 
 
 @router.post("/{session_id}/pause", response_model=SessionDetail)
-async def pause_session(session_id: int, manager: ManagerDep) -> SessionDetail:
-    return await run_in_threadpool(manager.pause_session, session_id)
+async def pause_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+    return await run_in_threadpool(service.pause, session_id)
 
 
 @router.post("/{session_id}/resume", response_model=SessionDetail)
-async def resume_session(session_id: int, manager: ManagerDep) -> SessionDetail:
-    return await run_in_threadpool(manager.resume_session, session_id)
+async def resume_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+    return await run_in_threadpool(service.resume, session_id)
 
 
 @router.post("/{session_id}/complete", response_model=SessionDetail)
-async def complete_session(session_id: int, manager: ManagerDep) -> SessionDetail:
-    return await run_in_threadpool(manager.complete_session, session_id)
+async def complete_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+    return await run_in_threadpool(service.complete, session_id)
 
 
 @router.post("/{session_id}/abort", response_model=SessionDetail)
 async def abort_session(
-    session_id: int, manager: ManagerDep, body: SessionAbort | None = None
+    session_id: int, service: SessionServiceDep, body: SessionAbort | None = None
 ) -> SessionDetail:
     reason = (body or SessionAbort()).reason
-    return await run_in_threadpool(manager.abort_session, session_id, reason)
+    return await run_in_threadpool(service.abort, session_id, reason)
 
 
 @router.get("/{session_id}/trials", response_model=TrialsPublic)

@@ -10,8 +10,14 @@
     POST  /api/trials/{id}/invalidate TrialInvalidate -> TrialPublic
     GET   /api/trials/{id}/events                    -> EventsPublic
     GET   /api/trials/{id}/samples?fields=t_s,f_h_n&max_points=2000   -> SamplesPublic
+    GET   /api/trials/{id}/metrics                   -> TrialMetricsPublic (the paper's metrics)
 
 Arming while another trial is armed or running is 409; an unreachable controller is 503.
+
+The metrics use the best onset labels (server/routes/labels.py): Driving = Driving onset ..
+Contact onset, Contact = Contact onset .. target reached (the first record whose phase is
+TARGET or later, where RETRACT appeared), as `analysis.metrics`; 409 without both labels or
+for a trial that never reached the target, 422 for onsets out of order.
 """
 
 from __future__ import annotations
@@ -23,11 +29,14 @@ import numpy as np
 from fastapi import APIRouter, Query
 from sqlalchemy import func, select
 
+from analysis.metrics import METRIC_UNITS, trial_metrics
 from controller.errors import InputError
-from controller.wire import RECORD_DTYPE
-from server.deps import ManagerDep, SessionDep
-from server.manager import NotFound, is_latest, trial_public
-from server.models import Event, SampleChunk, Trial, TrialStatus
+from controller.subtask import CONTACT, DRIVING, IDLE
+from controller.wire import RECORD_DTYPE, TrialPhase
+from server.deps import SessionDep, TrialServiceDep
+from server.errors import Conflict
+from server.models import Event, SampleChunk, Subtask, Trial, TrialStatus, best_labels
+from server.onsets import onset_index, onset_s, recorded
 from server.samples import load_samples, sample_gaps
 from server.schemas import (
     EventPublic,
@@ -39,22 +48,17 @@ from server.schemas import (
     TrialArm,
     TrialDetail,
     TrialInvalidate,
+    TrialMetricsPublic,
     TrialPublic,
     TrialRedo,
     TrialsPublic,
     TrialUpdate,
 )
+from server.views import find_trial, is_latest, trial_public
 
 router = APIRouter(prefix="/trials", tags=["trials"])
 
 DEFAULT_FIELDS = "seq,t_s,x_m,v_mps,f_int_n,f_h_n,b_nspm,alpha,depth_m,label,truth,phase"
-
-
-def _get(db: SessionDep, trial_id: int) -> Trial:
-    trial = db.get(Trial, trial_id)
-    if trial is None:
-        raise NotFound(f"no trial with id {trial_id}")
-    return trial
 
 
 @router.get("", response_model=TrialsPublic)
@@ -90,7 +94,7 @@ def list_trials(
 
 @router.get("/{trial_id}", response_model=TrialDetail)
 def read_trial(trial_id: int, db: SessionDep) -> TrialDetail:
-    trial = _get(db, trial_id)
+    trial = find_trial(db, trial_id)
     first, last = db.execute(
         select(func.min(SampleChunk.first_seq), func.max(SampleChunk.last_seq)).where(
             SampleChunk.trial_id == trial_id
@@ -108,33 +112,37 @@ def read_trial(trial_id: int, db: SessionDep) -> TrialDetail:
 
 
 @router.patch("/{trial_id}", response_model=TrialPublic)
-def update_trial(trial_id: int, body: TrialUpdate, manager: ManagerDep) -> TrialPublic:
-    return manager.update_trial(trial_id, body)
+def update_trial(trial_id: int, body: TrialUpdate, service: TrialServiceDep) -> TrialPublic:
+    return service.update(trial_id, body)
 
 
 @router.post("/{trial_id}/arm", response_model=TrialPublic)
-def arm_trial(trial_id: int, manager: ManagerDep, body: TrialArm | None = None) -> TrialPublic:
-    return manager.arm(trial_id, body or TrialArm())
+def arm_trial(trial_id: int, service: TrialServiceDep, body: TrialArm | None = None) -> TrialPublic:
+    return service.arm(trial_id, body or TrialArm())
 
 
 @router.post("/{trial_id}/abort", response_model=TrialPublic)
-def abort_trial(trial_id: int, manager: ManagerDep, body: TrialAbort | None = None) -> TrialPublic:
-    return manager.abort(trial_id, (body or TrialAbort()).reason)
+def abort_trial(
+    trial_id: int, service: TrialServiceDep, body: TrialAbort | None = None
+) -> TrialPublic:
+    return service.abort(trial_id, (body or TrialAbort()).reason)
 
 
 @router.post("/{trial_id}/end", response_model=TrialPublic)
-def end_trial(trial_id: int, manager: ManagerDep) -> TrialPublic:
-    return manager.end(trial_id)
+def end_trial(trial_id: int, service: TrialServiceDep) -> TrialPublic:
+    return service.end(trial_id)
 
 
 @router.post("/{trial_id}/redo", response_model=TrialPublic, status_code=201)
-def redo_trial(trial_id: int, manager: ManagerDep, body: TrialRedo | None = None) -> TrialPublic:
-    return manager.redo(trial_id, body or TrialRedo())
+def redo_trial(
+    trial_id: int, service: TrialServiceDep, body: TrialRedo | None = None
+) -> TrialPublic:
+    return service.redo(trial_id, body or TrialRedo())
 
 
 @router.post("/{trial_id}/invalidate", response_model=TrialPublic)
-def invalidate_trial(trial_id: int, body: TrialInvalidate, manager: ManagerDep) -> TrialPublic:
-    return manager.invalidate(trial_id, body.reason)
+def invalidate_trial(trial_id: int, body: TrialInvalidate, service: TrialServiceDep) -> TrialPublic:
+    return service.invalidate(trial_id, body.reason)
 
 
 @router.get("/{trial_id}/events", response_model=EventsPublic)
@@ -143,7 +151,7 @@ def trial_events(
     db: SessionDep,
     limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
 ) -> EventsPublic:
-    _get(db, trial_id)
+    find_trial(db, trial_id)
     query = select(Event).where(Event.trial_id == trial_id)
     count = db.scalar(select(func.count()).select_from(query.subquery())) or 0
     rows = db.scalars(query.order_by(Event.seq.is_(None), Event.seq, Event.id).limit(limit))
@@ -157,7 +165,7 @@ def trial_samples(
     fields: Annotated[str, Query(description="comma-separated record fields")] = DEFAULT_FIELDS,
     max_points: Annotated[int, Query(ge=2, le=100_000)] = 2000,
 ) -> SamplesPublic:
-    trial = _get(db, trial_id)
+    trial = find_trial(db, trial_id)
     names = [f.strip() for f in fields.split(",") if f.strip()]
     unknown = [n for n in names if n not in (RECORD_DTYPE.names or ())]
     if unknown or not names:
@@ -177,4 +185,50 @@ def trial_samples(
             columns[name] = [int(v) for v in column.tolist()]
     return SamplesPublic(
         trial_id=trial_id, n_samples=trial.n_samples, stride=stride, columns=columns
+    )
+
+
+@router.get("/{trial_id}/metrics", response_model=TrialMetricsPublic)
+def read_metrics(trial_id: int, db: SessionDep) -> TrialMetricsPublic:
+    trial = find_trial(db, trial_id)
+    records = recorded(db, trial)
+    best = best_labels(db, [trial_id])[trial_id]
+    missing = [s.value for s in (Subtask.DRIVING, Subtask.CONTACT) if s not in best]
+    if missing:
+        raise Conflict(
+            f"trial {trial_id} has no {' or '.join(missing)} onset label: set one in the "
+            "trial review, or suggest auto labels"
+        )
+    reached = np.flatnonzero(records["phase"] >= TrialPhase.TARGET)
+    if reached.size == 0:
+        raise Conflict(
+            f"trial {trial_id} never reached the target depth ({trial.status.value}): "
+            "the Contact metrics need the drilling to the target"
+        )
+    end = int(reached[0])
+    i_driving = onset_index(records, best[Subtask.DRIVING])
+    i_contact = onset_index(records, best[Subtask.CONTACT])
+    if not i_driving < i_contact < end:
+        raise InputError(
+            f"trial {trial_id}: the onsets are out of order (Driving at record {i_driving}, "
+            f"Contact at record {i_contact}, target at record {end}): correct the labels"
+        )
+    part = records[:end]
+    label = np.full(end, IDLE, dtype=np.int8)
+    label[i_driving:i_contact] = DRIVING
+    label[i_contact:] = CONTACT
+    metrics = trial_metrics(part["t_s"], part["v_mps"], part["f_h_n"], part["f_int_n"], label)
+    onsets: dict[str, float] = {
+        "driving": onset_s(best[Subtask.DRIVING], records),
+        "contact": onset_s(best[Subtask.CONTACT], records),
+        "target": float(records["t_s"][end]),
+    }
+    return TrialMetricsPublic(
+        trial_id=trial_id,
+        metrics=metrics.to_dict(),
+        units=dict(METRIC_UNITS),
+        onsets=onsets,
+        sources={k.value: v.source.value for k, v in best.items()},
+        label_ids={k.value: v.id for k, v in best.items()},
+        n_samples=end,
     )

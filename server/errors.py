@@ -1,0 +1,115 @@
+"""The API's errors: what a request can fail with, and how each becomes a JSON response.
+
+Every error response is `{"detail": "what is wrong"}` (validation errors add `errors`, the
+offending fields). The statuses:
+
+    NotFound, an unknown id                   404
+    Conflict, the action does not fit now     409   (also ControllerRefused, IntegrityError)
+    InputError, bad input naming the field    422   (also request validation)
+    ControllerUnavailable                     503   (also OperationalError: the database)
+    another PhrilabError                      400
+    anything else                             500   (logged with its traceback)
+
+    add_error_handlers(app)   # what create_app does
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from sqlalchemy.exc import IntegrityError, OperationalError
+
+from controller.errors import InputError, PhrilabError
+from server.supervisor import ControllerRefused, ControllerUnavailable
+
+log = logging.getLogger("phrilab.server")
+
+SHOWN_ERRORS = 5
+"""Validation errors spelled out in `detail`; the rest are counted."""
+
+
+class NotFound(PhrilabError):
+    """An id that does not exist (404)."""
+
+
+class Conflict(PhrilabError):
+    """The action does not fit the current state (409)."""
+
+
+class TooLarge(PhrilabError):
+    """A request body (an upload) over its size limit (413)."""
+
+
+def add_error_handlers(app: FastAPI) -> None:
+    """Map each error type onto its status (the most specific handler wins)."""
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(InputError, _status_handler(422))
+    app.add_exception_handler(NotFound, _status_handler(404))
+    app.add_exception_handler(Conflict, _status_handler(409))
+    app.add_exception_handler(TooLarge, _status_handler(413))
+    app.add_exception_handler(ControllerRefused, _status_handler(409))
+    app.add_exception_handler(ControllerUnavailable, _status_handler(503))
+    app.add_exception_handler(PhrilabError, _status_handler(400))
+    app.add_exception_handler(IntegrityError, _integrity_error)
+    app.add_exception_handler(OperationalError, _operational_error)
+    app.add_exception_handler(Exception, _internal_error)
+
+
+def _format_error(err: dict[str, Any]) -> str:
+    parts = [str(part) for part in err.get("loc", ())]
+    where = ".".join(parts[1:] if parts[:1] == ["body"] else parts) or "body"
+    if err.get("type") == "json_invalid":
+        why = (err.get("ctx") or {}).get("error", "")
+        return f"malformed JSON in the request body{f': {why}' if why else ''}"
+    if err.get("type") == "missing" and where == "body":
+        return "the request needs a JSON body"
+    return f"{where}: {err.get('msg', 'invalid')}"
+
+
+async def _validation_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    errors = list(exc.errors())
+    shown = errors[:SHOWN_ERRORS]
+    detail = "; ".join(_format_error(e) for e in shown) or "invalid request"
+    if len(errors) > SHOWN_ERRORS:
+        detail += f"; and {len(errors) - SHOWN_ERRORS} more"
+    safe = jsonable_encoder(
+        [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in errors]
+    )
+    return JSONResponse({"detail": detail, "errors": safe}, status_code=422)
+
+
+def _status_handler(status: int) -> Callable[[Request, Exception], Awaitable[Response]]:
+    async def handler(request: Request, exc: Exception) -> Response:
+        return JSONResponse({"detail": str(exc)}, status_code=status)
+
+    return handler
+
+
+async def _integrity_error(request: Request, exc: Exception) -> Response:
+    orig = getattr(exc, "orig", exc)
+    first = str(orig).strip().splitlines()[0] if str(orig).strip() else type(orig).__name__
+    return JSONResponse(
+        {"detail": f"the change conflicts with stored data: {first}"}, status_code=409
+    )
+
+
+async def _operational_error(request: Request, exc: Exception) -> Response:
+    log.error("database error: %s", exc)
+    return JSONResponse(
+        {"detail": "the database is unavailable or busy; try again"}, status_code=503
+    )
+
+
+async def _internal_error(request: Request, exc: Exception) -> Response:
+    log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    return JSONResponse(
+        {"detail": f"internal error ({type(exc).__name__}): see the server log"},
+        status_code=500,
+    )

@@ -1,0 +1,143 @@
+"""Serving a station over HTTP until SIGINT/SIGTERM: what `phrilab serve` calls.
+
+from server.serve import serve
+serve(get_settings(), ServerOptions(), announce=print)
+"""
+
+from __future__ import annotations
+
+import secrets
+import signal
+import socket
+import sys
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import uvicorn
+from pydantic import SecretStr
+from sqlalchemy.exc import OperationalError
+
+from controller.errors import InputError
+from server.app import create_app
+from server.db import normalise_url
+from server.migrate import upgrade
+from server.settings import Settings
+from server.station import ServerOptions, Station
+
+GIL_SWITCH_S = 0.001
+"""Python thread switch interval of the server process, s: the recorder's reader and the event
+loop wait at most this long for the GIL when another thread (a request, the writer compressing
+chunks) holds it, which bounds the prompt's latency (Python's default is 5 ms)."""
+
+
+@dataclass(frozen=True)
+class ServeInfo:
+    """What `phrilab serve` prints once the station runs."""
+
+    console_url: str
+    docs_url: str
+    prompt_url: str
+    token: str
+    database: str
+    revision: str | None
+    controller: str
+    station: str
+    liveview_url: str | None = None
+
+
+def port_free(host: str, port: int) -> bool:
+    """Whether host:port can be bound now (checked before starting anything)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def serve(
+    settings: Settings,
+    options: ServerOptions | None = None,
+    *,
+    announce: Callable[[ServeInfo], None] = lambda info: None,
+    log_level: str = "warning",
+) -> int:
+    """Migrate the database, start the station and serve HTTP until SIGINT/SIGTERM; then the
+    controller is stopped first, the recorder flushed, and 0 returned."""
+    options = options or ServerOptions()
+    if not port_free(settings.host, settings.port):
+        raise InputError(
+            f"port {settings.port} on {settings.host} is in use (another phrilab serve?): "
+            "choose another with --port"
+        )
+    shown_db = normalise_url(settings.database_url).render_as_string(hide_password=True)
+    try:
+        revision = upgrade(settings.database_url)
+    except OperationalError as exc:
+        first = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
+        raise InputError(f"cannot open the database {shown_db}: {first}") from None
+    if settings.operator_token is None:
+        settings = settings.model_copy(
+            update={"operator_token": SecretStr(secrets.token_urlsafe(24))}
+        )
+    app = create_app(settings, options)
+    station: Station = app.state.station
+    shown = socket.gethostname() if settings.host in ("0.0.0.0", "::") else settings.host
+    base = f"http://{f'[{shown}]' if ':' in shown else shown}:{settings.port}"
+
+    def started(st: Station) -> None:
+        sup = st.supervisor
+        if sup is None:
+            what = "not managed (--no-controller)"
+        else:
+            launch = sup.launch
+            scale = f", time scale {launch.time_scale:g}" if launch.robot == "sim" else ""
+            what = f"{launch.robot} robot at {launch.rate_hz} Hz{scale}: {sup.state.value}" + (
+                f" (pid {sup.pid})" if sup.pid else ""
+            )
+        announce(
+            ServeInfo(
+                console_url=f"{base}/?token={station.operator_token}",
+                docs_url=f"{base}/docs",
+                prompt_url=f"{base}/prompt",
+                token=station.operator_token,
+                database=shown_db,
+                revision=revision,
+                controller=what,
+                station=options.station,
+                liveview_url=station.liveview.url if station.liveview is not None else None,
+            )
+        )
+
+    station.on_started.append(started)
+
+    class _Server(uvicorn.Server):
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            station.begin_shutdown()  # the controller first, while HTTP winds down
+            super().handle_exit(sig, frame)
+
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=log_level,
+        access_log=False,
+        lifespan="on",
+        timeout_graceful_shutdown=3,
+    )
+    server = _Server(config)
+    sys.setswitchinterval(GIL_SWITCH_S)
+    if threading.current_thread() is threading.main_thread():
+        # uvicorn re-raises the signal that stopped it once it is done; make that a no-op so a
+        # clean shutdown ends with exit code 0.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: None)
+    try:
+        server.run()
+    finally:
+        station.stop_blocking()  # already done by the lifespan, unless a second Ctrl-C forced it
+    return 0 if server.started else 1
