@@ -34,6 +34,7 @@ VERBS: dict[str, str] = {
     "export": "export the trial database (sqlite, csv or parquet)",
     "import": "import a simulated study into the trial database",
     "bench": "benchmarks (loop, stream, sim, infer, step, ...)",
+    "gen-ui": "generate the browser's constants (ui/generated/wire.js) from the Python ones",
 }
 
 

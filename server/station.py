@@ -50,7 +50,7 @@ from server.prompts import BroadcastHub, ControllerState, PromptHub
 from server.recorder import FLUSH_S, POLL_S, RECOVERY_ATTACH_S, Recorder
 from server.session_service import SessionService
 from server.settings import Settings
-from server.supervisor import ControllerLaunch, ControllerLink, Supervisor
+from server.supervisor import ControllerLaunch, ControllerLink, Supervisor, SupervisorState
 from server.trial_service import TrialService
 
 log = logging.getLogger("phrilab.server")
@@ -254,8 +254,9 @@ class Station:
     def controller_state(self) -> dict[str, Any]:
         """What GET /api/controller shows (ControllerPublic's fields)."""
         sup = self.supervisor
+        disabled = {"state": SupervisorState.DISABLED.value}
         return {
-            "supervisor": sup.info() if sup is not None else {"state": "disabled"},
+            "supervisor": sup.info() if sup is not None else disabled,
             "reachable": self.recorder.attached and self.recorder.live()["writer_alive"],
             "status": json_safe(self.recorder.controller_status()),
             "live": self.recorder.live(),

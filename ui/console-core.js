@@ -1,6 +1,9 @@
 // The console's plumbing: the operator token, the HTTP API (errors in words), the operator
 // WebSocket (reconnects by itself), and small DOM helpers (elements, toasts, dialogs, formats).
-// Plain ES module, no dependencies; every page imports what it needs from here.
+// Plain ES module, no dependencies but the generated constants; every page imports what it
+// needs from here.
+
+import { CLOSE_UNAUTHORIZED, MESSAGE, SUBTASK_UNKNOWN, SUBTASKS as SUBTASK_NAMES } from "./generated/wire.js";
 
 const TOKEN_KEY = "phrilab.operatorToken";
 
@@ -159,7 +162,7 @@ export class LiveLink extends EventTarget {
     let authorised = false;
     ws.onopen = () => {
       this.lastHeard = performance.now();
-      ws.send(JSON.stringify({ type: "auth", token: auth.token }));
+      ws.send(JSON.stringify({ type: MESSAGE.AUTH, token: auth.token }));
     };
     ws.onmessage = (event) => {
       this.lastHeard = performance.now();
@@ -170,26 +173,26 @@ export class LiveLink extends EventTarget {
         return;
       }
       if (!msg || typeof msg !== "object") return;
-      if (msg.type === "error") {
+      if (msg.type === MESSAGE.ERROR) {
         this.setStatus("unauthorized", msg.detail || "invalid operator token");
         auth.rejected(msg.detail || "invalid operator token");
         return;
       }
-      if (msg.type === "hello") {
+      if (msg.type === MESSAGE.HELLO) {
         authorised = true;
         this.retryMs = FIRST_RETRY_MS;
         this.retries = 0;
         this.connects += 1;
         this.snapshot = msg.state;
         this.setStatus("open");
-      } else if (msg.type === "state") {
+      } else if (msg.type === MESSAGE.STATE) {
         this.snapshot = msg;
       }
-      this.dispatchEvent(new CustomEvent("message", { detail: msg.type === "hello" ? msg.state : msg }));
+      this.dispatchEvent(new CustomEvent("message", { detail: msg.type === MESSAGE.HELLO ? msg.state : msg }));
     };
     ws.onclose = (event) => {
       if (this.socket === ws) this.socket = null;
-      if (event.code === 4401 || this.status === "unauthorized") {
+      if (event.code === CLOSE_UNAUTHORIZED || this.status === "unauthorized") {
         this.setStatus("unauthorized", event.reason || "invalid operator token");
         return;
       }
@@ -452,10 +455,11 @@ export function localInput(iso) {
   return shifted.toISOString().slice(0, 16);
 }
 
-export const SUBTASKS = ["Idle", "Driving", "Contact"];
+/** Subtask names for people, index = code. */
+export const SUBTASKS = SUBTASK_NAMES.map((name) => name[0].toUpperCase() + name.slice(1));
 
 export function subtaskName(code) {
-  return SUBTASKS[code] || (code === -1 ? "Unknown" : "–");
+  return SUBTASKS[code] || (code === SUBTASK_UNKNOWN ? "Unknown" : "–");
 }
 
 export const PHASE_TEXT = {

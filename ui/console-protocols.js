@@ -3,6 +3,7 @@
 // A protocol is locked once a session uses it: then only its name and description change.
 
 import { act, api, dateTime, h, num, setText, showError, toast } from "./console-core.js";
+import { SUBTASKS } from "./generated/wire.js";
 
 const POLICIES = {
   shared: "Shared: one seeded shuffle, the same for every participant (the paper)",
@@ -17,7 +18,7 @@ export function param(v, digits = 0) {
   if (typeof v === "number") return num(v, v % 1 ? 2 : digits);
   if (Array.isArray(v)) return v.map((x) => num(x, x % 1 ? 2 : digits)).join(" → ");
   if (v && typeof v === "object") {
-    const values = ["idle", "driving", "contact"].map((k) => v[k]);
+    const values = SUBTASKS.map((k) => v[k]);
     if (values.every((x) => x === values[0])) return num(values[0], values[0] % 1 ? 2 : digits);
     return values.map((x) => num(x, x % 1 ? 2 : digits)).join(" / ");
   }

@@ -5,14 +5,16 @@
 import {
   act, api, ask, clock, dateTime, go, h, num, PHASE_TEXT, setAttr, setText, showError, subtaskName, toast,
 } from "./console-core.js";
+import {
+  CONTROLLER_PROCESS, EVENT_KIND, FINISHED_TRIAL, MESSAGE, PHASE, PHASES, TRIAL_STATUS, UNFINISHED_TRIAL,
+} from "./generated/wire.js";
 
 const ARM_CONFIRM_MS = 5000;
-const ACTIVE = new Set(["armed", "running"]);
-const FINISHED = new Set(["completed", "aborted", "faulted"]);
+const ACTIVE = new Set(UNFINISHED_TRIAL);
+const FINISHED = new Set(FINISHED_TRIAL);
 const LOG_LINES = 60;
 const DRIFT_MS = 2000;
 const CONFIRM_HINT = "A arm (press twice) · E end · X abort · ? all keys";
-const PHASES = ["none", "homing", "armed", "driving", "contact", "target", "retracted", "done", "aborted", "faulted"];
 const PHASE_TONE = {
   none: "idle", homing: "warn", armed: "go", driving: "live", contact: "live", target: "retract",
   retracted: "ok", done: "ok", aborted: "idle", faulted: "danger",
@@ -390,36 +392,35 @@ class SessionPage {
   // ------------------------------------------------------------------ live messages
 
   onMessage(msg) {
-    if (msg.type === "state") {
+    if (msg.type === MESSAGE.STATE) {
       this.snapshot = msg;
       this.renderNow(msg);
       this.checkDrift(msg.session);
       return;
     }
     if (!this.detail) {
-      if (msg.type === "session" && msg.session && ["running", "paused"].includes(msg.session.status) && !this.params.length) this.open(msg.session.id);
+      if (msg.type === MESSAGE.SESSION && msg.session && ["running", "paused"].includes(msg.session.status) && !this.params.length) this.open(msg.session.id);
       return;
     }
-    if (msg.type === "trial" && msg.trial && msg.trial.session_id === this.detail.id) {
+    if (msg.type === MESSAGE.TRIAL && msg.trial && msg.trial.session_id === this.detail.id) {
       const t = msg.trial;
       const old = this.trial(t.id);
-      if (old && old.status !== t.status) this.addLog(`Trial ${t.slot + 1}${t.attempt > 1 ? `·${t.attempt}` : ""} ${t.condition_name}: ${old.status} → ${t.status}`, t.status === "faulted" ? "danger" : "");
+      if (old && old.status !== t.status) this.addLog(`Trial ${t.slot + 1}${t.attempt > 1 ? `·${t.attempt}` : ""} ${t.condition_name}: ${old.status} → ${t.status}`, t.status === TRIAL_STATUS.FAULTED ? "danger" : "");
       if (old) Object.assign(old, t);
       else this.detail.trials.push(t);
       this.render();
-    } else if (msg.type === "session" && msg.session && msg.session.id === this.detail.id) {
+    } else if (msg.type === MESSAGE.SESSION && msg.session && msg.session.id === this.detail.id) {
       if (msg.session.status !== this.detail.status) this.addLog(`Session ${this.detail.status} → ${msg.session.status}`);
       this.mergeSession(msg.session, true);
-    } else if (msg.type === "phase") {
+    } else if (msg.type === MESSAGE.PHASE) {
       const from = typeof msg.previous === "number" ? PHASES[msg.previous] || msg.previous : msg.previous;
       const extra = msg.text && msg.text !== msg.phase ? ` (${msg.text})` : "";
-      this.addLog(`Phase ${from ?? "?"} → ${msg.phase}${extra}`, msg.phase === "faulted" ? "danger" : "");
-    } else if (msg.type === "event" && msg.event) {
+      this.addLog(`Phase ${from ?? "?"} → ${msg.phase}${extra}`, msg.phase === PHASES[PHASE.FAULTED] ? "danger" : "");
+    } else if (msg.type === MESSAGE.EVENT && msg.event) {
       const e = msg.event;
-      const kind = e.kind_name || e.kind;
-      if (kind === "safety" || kind === 3 || kind === "fault" || kind === 5) this.addLog(`${kind === 3 || kind === "safety" ? "Safety" : "Fault"}: ${e.text || e.code}`, "danger");
-    } else if (msg.type === "controller") {
-      this.addLog(`Controller ${msg.state}${msg.reason ? `: ${msg.reason}` : ""}`, msg.state === "exited" ? "danger" : "");
+      if (e.kind === EVENT_KIND.SAFETY || e.kind === EVENT_KIND.FAULT) this.addLog(`${e.kind === EVENT_KIND.SAFETY ? "Safety" : "Fault"}: ${e.text || e.code}`, "danger");
+    } else if (msg.type === MESSAGE.CONTROLLER) {
+      this.addLog(`Controller ${msg.state}${msg.reason ? `: ${msg.reason}` : ""}`, msg.state === CONTROLLER_PROCESS.EXITED ? "danger" : "");
     }
   }
 

@@ -1,7 +1,8 @@
 // Station page: the controller process, the robot, the force sensors, the loop's timing, the
 // recorder and the prompt page, live from the operator WebSocket; tare, e-stop reset, restart.
 
-import { act, api, ask, dateTime, h, num, resetEstop, setAttr, setText, signed, toast } from "./console-core.js";
+import { act, api, ask, dateTime, h, num, resetEstop, setAttr, setText, signed, SUBTASKS, toast } from "./console-core.js";
+import { MESSAGE, SUPERVISOR } from "./generated/wire.js";
 
 const get = (obj, path) => path.split(".").reduce((o, k) => (o === null || o === undefined ? undefined : o[k]), obj);
 
@@ -44,7 +45,7 @@ export function mount(root) {
 
   const cards = [
     card("Controller process", [
-      { label: "State", get: (s) => get(s, "controller.supervisor.state"), tone: (v, s) => (v === "running" && get(s, "controller.reachable") ? "ok" : v === "disabled" ? "idle" : "danger") },
+      { label: "State", get: (s) => get(s, "controller.supervisor.state"), tone: (v, s) => (v === SUPERVISOR.RUNNING && get(s, "controller.reachable") ? "ok" : v === SUPERVISOR.DISABLED ? "idle" : "danger") },
       { label: "Reachable", get: (s) => get(s, "controller.reachable"), tone: (v) => (v ? "ok" : "danger") },
       { label: "PID", get: (s) => get(s, "controller.supervisor.pid") },
       { label: "Robot", get: (s) => get(s, "controller.supervisor.robot") || status("robot.driver")(s) },
@@ -71,7 +72,7 @@ export function mount(root) {
       { label: "Interaction F_int", get: liveOf("f_int_n"), unit: "N", format: (v) => signed(v, 2), big: true },
       { label: "Driver", get: status("sensors.driver") },
       { label: "Bias (int, h)", get: (s) => (status("sensors.bias_n")(s) || []).map((b) => num(b, 3)).join(", ") || undefined, unit: "N" },
-      { label: "Subtask now", get: (s) => ["Idle", "Driving", "Contact"][liveOf("label")(s)] || "–" },
+      { label: "Subtask now", get: (s) => SUBTASKS[liveOf("label")(s)] || "–" },
     ], h("div.card-actions", tareButton)),
     card("Control loop", [
       { label: "Rate", get: status("loop.rate_hz"), unit: "Hz", digits: 0, big: true },
@@ -117,7 +118,7 @@ export function mount(root) {
       clearInterval(timer);
     },
     onMessage(msg) {
-      if (msg.type !== "state") return;
+      if (msg.type !== MESSAGE.STATE) return;
       for (const c of cards) c.update(msg);
       resetButton.disabled = !get(msg, "controller.status.safety.latched");
     },

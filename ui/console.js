@@ -16,15 +16,11 @@ import * as session from "./console-session.js";
 import * as review from "./console-review.js";
 import * as models from "./console-models.js";
 import * as exporter from "./console-export.js";
+import { CONTROLLER_PROCESS, ESTOP_BIT, MESSAGE, PHASE, PHASES, SAFETY_NAMES, SUPERVISOR, TRIAL_STATUS } from "./generated/wire.js";
 
 const PAGES = { station, participants, protocols, session, review, models, export: exporter };
 const ORDER = ["station", "participants", "protocols", "session", "review", "models", "export"];
-const ESTOP_BIT = 16;
-const SAFETY_NAMES = {
-  1: "velocity limit", 2: "acceleration limit", 4: "force limit", 8: "workspace", 16: "E-STOP",
-  32: "non-finite input", 64: "source fallback", 128: "passivity", 256: "robot fault",
-  512: "log fault", 1024: "parameter invalid",
-};
+const DEPTH_PHASES = new Set([PHASES[PHASE.CONTACT], PHASES[PHASE.TARGET]]);
 
 const $ = (id) => document.getElementById(id);
 let current = null; // {name, controller}
@@ -96,13 +92,13 @@ function updateHeader(snap) {
   const pill = $("pill-controller");
   let text;
   let t;
-  if (sup.state === "disabled") {
+  if (sup.state === SUPERVISOR.DISABLED) {
     [text, t] = [controller.reachable ? "External · up" : "Not managed", controller.reachable ? "ok" : "warn"];
   } else if (!controller.reachable) {
-    [text, t] = [sup.state === "running" ? "Unreachable" : (sup.state || "down"), sup.state === "starting" || sup.state === "restarting" ? "warn" : "danger"];
+    [text, t] = [sup.state === SUPERVISOR.RUNNING ? "Unreachable" : (sup.state || "down"), sup.state === SUPERVISOR.STARTING || sup.state === SUPERVISOR.RESTARTING ? "warn" : "danger"];
   } else {
     const rate = status && status.rate_hz ? ` · ${Math.round(status.rate_hz)} Hz` : "";
-    [text, t] = [`${sup.state === "external" ? "External" : "Running"}${rate}`, "ok"];
+    [text, t] = [`${sup.state === SUPERVISOR.EXTERNAL ? "External" : "Running"}${rate}`, "ok"];
   }
   setText($("controller-text"), text);
   tone(pill, t);
@@ -137,10 +133,10 @@ function updateHeader(snap) {
   let trialTone = "idle";
   if (trial) {
     const phase = PHASE_TEXT[lv.phase] || lv.phase || trial.status;
-    const depth = lv.phase === "contact" || lv.phase === "target" ? ` · ${num((lv.depth_m || 0) * 1e3, 1)} of ${num(trial.target_depth_m * 1e3, 1)} mm` : "";
+    const depth = DEPTH_PHASES.has(lv.phase) ? ` · ${num((lv.depth_m || 0) * 1e3, 1)} of ${num(trial.target_depth_m * 1e3, 1)} mm` : "";
     const of = sess ? `/${sess.n_slots}` : "";
     trialText = `${trial.slot + 1}${of} ${trial.condition_name} · ${phase}${depth}`;
-    trialTone = trial.status === "running" ? "live" : "warn";
+    trialTone = trial.status === TRIAL_STATUS.RUNNING ? "live" : "warn";
   } else if (sess) {
     const done = sess.current_slot >= sess.n_slots;
     trialText = `${sess.participant_code} · ${sess.n_completed}/${sess.n_slots} done · ${sess.status === "paused" ? "paused" : done ? "all done" : `next: ${sess.current_slot + 1}`}`;
@@ -272,8 +268,8 @@ function boot() {
   });
   live.addEventListener("message", (event) => {
     const msg = event.detail;
-    if (msg.type === "state" && live.status === "open") updateHeader(msg);
-    if (msg.type === "controller" && msg.state === "exited") {
+    if (msg.type === MESSAGE.STATE && live.status === "open") updateHeader(msg);
+    if (msg.type === MESSAGE.CONTROLLER && msg.state === CONTROLLER_PROCESS.EXITED) {
       toast("error", `The controller process exited: ${msg.reason || "no reason given"}. The supervisor restarts it.`);
     }
     if (current && current.controller.onMessage) {

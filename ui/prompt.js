@@ -1,13 +1,15 @@
 // The participant's prompt page: applies every {"type": "prompt"} message from /ws/prompt at
 // once, acknowledges it ({"type": "ack", "id"}), and reconnects by itself (exponential backoff
-// with jitter; a "Connecting…" screen while offline). No build step, no dependencies.
+// with jitter; a "Connecting…" screen while offline). No build step; the one import is the
+// generated constants (the message types).
 //
 // Test and benchmark hook (window.phrilabPrompt): `applied` lists every applied message with
 // applied_ms (performance.now() right after the DOM was changed) and painted_ms (the next
 // animation frame), next to the server's event_mono_ns / detected_mono_ns / published_mono_ns;
 // `now()` is performance.now() (clock sync), `render(msg)` draws a message without logging it.
+import { MESSAGE } from "./generated/wire.js";
+
 (() => {
-  "use strict";
 
   const MAX_LOG = 5000;
   const FIRST_DELAY_MS = 250;
@@ -69,7 +71,7 @@
     hook.current = msg;
     hook.applied.push(entry);
     if (hook.applied.length > MAX_LOG) hook.applied.splice(0, hook.applied.length - MAX_LOG);
-    send({ type: "ack", id: msg.id });
+    send({ type: MESSAGE.ACK, id: msg.id });
   }
 
   function send(obj) {
@@ -108,7 +110,7 @@
       lastHeardMs = performance.now();
       let msg;
       try { msg = JSON.parse(event.data); } catch (err) { return; }
-      if (msg && msg.type === "prompt") apply(msg);
+      if (msg && msg.type === MESSAGE.PROMPT) apply(msg);
     };
     ws.onclose = () => {
       if (socket === ws) socket = null;

@@ -20,6 +20,7 @@ from controller import __version__
 from server.deps import ControllerCommandsDep, StationDep
 from server.errors import Conflict
 from server.schemas import CommandResult, ControllerPublic, EstopBody
+from server.supervisor import SupervisorState
 
 public_router = APIRouter(tags=["health"])
 router = APIRouter(prefix="/controller", tags=["controller"])
@@ -31,7 +32,7 @@ def health(station: StationDep) -> dict[str, Any]:
     return {
         "status": "ok",
         "version": __version__,
-        "controller": sup.state.value if sup is not None else "disabled",
+        "controller": (sup.state if sup is not None else SupervisorState.DISABLED).value,
         "recorder_attached": station.recorder.attached,
     }
 
