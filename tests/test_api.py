@@ -322,6 +322,34 @@ def test_conditions_library_and_validation(app_client: Any) -> None:
     assert bad.status_code == 422 and "controller" in bad.json()["detail"]
 
 
+def test_condition_responses_are_the_stored_snapshots_exactly(app_client: Any) -> None:
+    from controller.conditions import library
+
+    listed = app_client.get("/api/conditions").json()
+    assert listed["data"] == [c.to_dict() for c in library().values()]  # no added null keys
+    assert app_client.get("/api/conditions/T2").json() == library()["T2"].to_dict()
+    schemas = app_client.get("/openapi.json").json()["components"]["schemas"]
+    assert {"ConditionSnapshot", "ConditionSpec", "ModelPublic", "ModelsPublic"} <= set(schemas)
+    spec = schemas["ConditionSpec"]["properties"]
+    assert spec["controller"]["enum"] == ["ioac", "foac"]
+    unknown = app_client.post(
+        "/api/conditions/validate",
+        json={"name": "n", "controller": "foac", "m": 50, "b": 300, "stiffness": 3},
+    )
+    assert unknown.status_code == 422 and "stiffness" in unknown.json()["detail"]
+
+
+def test_metrics_live_with_the_trials_and_keep_their_path(app_client: Any) -> None:
+    paths = app_client.get("/openapi.json").json()["paths"]
+    assert paths["/api/trials/{trial_id}/metrics"]["get"]["tags"] == ["trials"]
+    missing = app_client.get("/api/trials/999/metrics")
+    assert missing.status_code == 404 and missing.json()["detail"] == "no trial with id 999"
+    assert app_client.post("/api/trials/999/metrics").status_code == 405
+    assert (
+        app_client.get("/api/trials/999/metrics", headers={"Authorization": ""}).status_code == 401
+    )
+
+
 # ---------------------------------------------------------------------------- sessions
 
 

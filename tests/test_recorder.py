@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 from sqlalchemy import select
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
 from controller.stream import StreamWriter, stream_name
@@ -528,3 +529,81 @@ def test_another_stations_unfinished_trial_is_left_alone(
     assert recorder.sync()
     assert trial_row(engine, trial_id).status is TrialStatus.ARMED
     assert len(stored(engine, trial_id)) == 0 and trial_id not in recorder.open_trials
+
+
+# ---------------------------------------------------------------------------- the seams
+
+
+def test_a_finish_that_failed_is_applied_again_whole(
+    engine: Any, trial_id: int, data_dir: Path, tmp_path: Path
+) -> None:
+    """The writer applies an item whole or leaves it appliable: a finish whose database was
+    gone keeps its samples pending, and the same item applied again stores and finishes."""
+    from server.db import make_engine
+    from server.recorder.errors import LastError
+    from server.recorder.open_trials import OpenTrials
+    from server.recorder.recovery import Recovery
+    from server.recorder.store import TrialStore
+    from server.recorder.work import FinishTrial, OpenTrial, Records
+    from server.recorder.writer import Writer
+
+    listener = Collect()
+    good = make_sessionmaker(engine)
+    store = TrialStore(good, data_dir / "trials", listener, LastError())
+    writer = Writer(store, Recovery(good, store, OpenTrials(), "test"), flush_s=60.0)
+    recs = script(trial_id)[: DONE_AT + 1]
+    writer.apply(OpenTrial(trial_id, None))
+    writer.apply(Records(trial_id, recs))
+    finish = FinishTrial(trial_id, TrialStatus.COMPLETED, "done")
+    gone = make_engine(f"sqlite:///{tmp_path / 'empty.db'}")
+    store.sessions = make_sessionmaker(gone)
+    with pytest.raises(OperationalError):  # an empty database: no tables
+        writer.apply(finish)
+    gone.dispose()
+    assert trial_row(engine, trial_id).status is TrialStatus.ARMED and not listener.updates
+    store.sessions = good
+    assert writer.apply(finish)  # the same item, again
+    done = trial_row(engine, trial_id)
+    assert done.status is TrialStatus.COMPLETED and done.n_samples == len(recs)
+    assert stored(engine, trial_id).tobytes() == recs.tobytes()
+    assert listener.updates == [(trial_id, TrialStatus.COMPLETED)]
+    writer.apply(finish)  # a third time: finished already, nothing changes
+    assert listener.updates == [(trial_id, TrialStatus.COMPLETED)]
+
+
+def test_open_trials_are_shared_state_with_one_running_mark_per_opening() -> None:
+    from server.recorder.open_trials import OpenTrials
+
+    trials = OpenTrials()
+    trials.recovered([(3, 30), (4, None)])
+    assert trials.ids == {3, 4} and trials.unconfirmed() == [3, 4] and trials.session_of(3) == 30
+    trials.open(5, 50)
+    assert trials.first_running(5) and not trials.first_running(5)
+    trials.discard(5)
+    trials.open(5, 50)  # armed again after a failed arm: its running is news again
+    assert trials.first_running(5)
+    trials.close(3)
+    assert trials.unconfirmed() == [4] and 3 not in trials
+    assert trials.close_all() == [4, 5] and not trials and trials.unconfirmed() == []
+
+
+def test_phases_come_from_whichever_of_record_or_event_is_first() -> None:
+    from server.recorder.clock import ClockMap
+    from server.recorder.phases import PhaseTracker
+
+    changes: list[PhaseChange] = []
+    clock = ClockMap(time_scale=2.0)
+    tracker = PhaseTracker(clock, changes.append)
+    recs = script(9)
+    clock.observe(5_000_000_000, float(recs["t_s"][0]))
+    tracker.phase_event(9, 2, int(recs["seq"][10]), float(recs["t_s"][10]), 0.0, 1, "armed")
+    tracker.records(recs[:150], seen_ns=2)  # ARMED again in the records: no second change
+    assert [(c.phase, c.previous, c.text) for c in changes] == [(2, 0, "armed"), (3, 2, "")]
+    assert changes[0].event_mono_ns == clock.mono_ns(float(recs["t_s"][10]))
+    assert tracker.armed_t_s == float(recs["t_s"][10]) and tracker.label == 1
+    tracker.records(recs[150:], seen_ns=3)
+    assert [c.phase for c in changes] == [code for _, code in PHASES][1:]
+    tracker.reset()
+    tracker.seed(recs[:50])  # attaching: where the stream is, no change reported
+    assert (tracker.phase, len(changes)) == (2, len(PHASES) - 1)
+    assert tracker.current(recs[49]).previous == -1

@@ -96,6 +96,21 @@ def test_bad_models_are_refused_with_a_reason(client: Any) -> None:
     assert client.post("/api/models/999/activate", headers=AUTH).status_code == 404
 
 
+def test_a_model_over_the_upload_limit_is_413(client: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    from server.routes import models
+
+    data = model_bytes(6)
+    monkeypatch.setattr(models, "MAX_MODEL_BYTES", len(data) - 1)  # under the body limit
+    refused = upload(client, data)
+    assert refused.status_code == 413
+    assert refused.json()["detail"] == (
+        f"model file too large ({len(data)} bytes, at most {len(data) - 1})"
+    )
+    assert client.get("/api/models", headers=AUTH).json()["count"] == 0
+    monkeypatch.setattr(models, "MAX_MODEL_BYTES", len(data))
+    assert upload(client, data).status_code == 201
+
+
 def test_controller_copy_is_content_addressed(dbsession: Session, tmp_path: Path) -> None:
     row = register_model(dbsession, model_bytes(5), name="net5")
     dbsession.commit()
