@@ -10,10 +10,12 @@ during Contact) -> `retract` (RETRACT at the target) -> `rest` (done; next trial
 Nothing personal is ever in a prompt (no participant code): only the screen, the depth and
 "trial 3 of 12".
 
-`PromptHub` turns the recorder's phase changes and records into prompt messages and pushes
-them the moment they change (progress at most every `PROGRESS_PERIOD_S`; the bar shows the
-deepest point reached in this Contact, so drill vibration never makes it shrink); `BroadcastHub`
-delivers messages from any thread to every WebSocket client on the server's event loop.
+`PromptHub` turns the recorder's phase changes and records into prompt messages
+(`server.messages.Prompt`) and pushes them the moment they change (progress at most every
+`PROGRESS_PERIOD_S`; the bar shows the deepest point reached in this Contact, so drill
+vibration never makes it shrink); `BroadcastHub` delivers messages
+(`server.messages.ServerMessage`) from any thread to every WebSocket client on the server's
+event loop.
 """
 
 from __future__ import annotations

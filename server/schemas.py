@@ -531,6 +531,16 @@ class ActiveModel(BaseModel):
 # ---------------------------------------------------------------------------- controller
 
 
+class HealthPublic(BaseModel):
+    """A liveness probe's answer (no token needed)."""
+
+    status: Literal["ok"]
+    version: str
+    controller: str
+    """The supervisor's state (`disabled` without a managed controller)."""
+    recorder_attached: bool
+
+
 class EstopBody(_Body):
     reason: Reason = "operator"
 

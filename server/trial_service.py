@@ -20,7 +20,6 @@ from pathlib import Path
 from sqlalchemy.orm import Session, sessionmaker
 
 from controller.errors import InputError
-from controller.wire import TrialPhase
 from server.arming import arm_order
 from server.console_feed import ConsoleFeed
 from server.errors import Conflict
@@ -35,6 +34,7 @@ from server.models import (
 )
 from server.prompts import PromptHub
 from server.recorder import Recorder
+from server.recorder.phases import runs_trial
 from server.schemas import TrialArm, TrialPublic, TrialRedo, TrialUpdate
 from server.session_service import SessionService
 from server.supervisor import ControllerLink, ControllerRefused, ControllerUnavailable
@@ -218,12 +218,7 @@ class TrialService:
             status = self.link.request("status")
         except (ControllerUnavailable, ControllerRefused):
             return False
-        if status.get("trial_id") != trial_id:
-            return False
-        try:
-            return TrialPhase.from_label(str(status.get("phase"))).running
-        except ValueError:
-            return False
+        return runs_trial(status, trial_id)
 
     # ------------------------------------------------------------------ redo, invalidate, edit
 

@@ -325,7 +325,10 @@ def test_serves_the_page_on_the_given_host_only(live: LiveView) -> None:
 def test_plots_and_panel_follow_a_trial(tmp_path: Path, live: LiveView) -> None:
     data = tmp_path / "data"
     with controller_process(data), ChannelClient(data) as client:
-        wait_for(lambda: live.online, 10.0, "the live view to attach")
+        # The target line comes from the controller's status document, published every 0.1 s
+        # after the heartbeat: a trial armed before the view has read one has no target in
+        # its first records, which the oracle below assumes (seen on a loaded machine).
+        wait_for(lambda: live.online and " Hz" in live.panel_text, 10.0, "the status document")
         live.set_window(30)
         client.request("arm", trial_id=7, condition=C3, target_depth_m=0.005)
         phases: set[str] = set()

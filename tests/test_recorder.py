@@ -209,6 +209,12 @@ def wait_for(condition: Callable[[], Any], timeout_s: float = 10.0) -> Any:
     raise AssertionError("condition not met in time")
 
 
+def attached(recorder: Recorder, w: StreamWriter) -> None:
+    """Wait for the recorder to attach, the writer beating meanwhile as a live controller
+    does (a segment whose heartbeat is older than 1 s is a dead controller's)."""
+    wait_for(lambda: w.beat() or recorder.attached)
+
+
 def trial_row(engine: Any, trial_id: int) -> Trial:
     with Session(engine) as s:
         trial = s.get(Trial, trial_id)
@@ -258,7 +264,7 @@ def test_every_sample_of_the_trial_is_stored_and_the_trial_finished(
     listener = Collect()
     recorder = make_recorder(listener=listener)
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     other = script(trial_id + 100)[:50]  # records of a trial nobody opened: not stored
     other["seq"] += 5000
@@ -316,7 +322,7 @@ def test_a_trial_finishes_only_once_its_late_phase_event_is_in(
     w = writer()
     recorder = make_recorder()
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)
     evs = phase_events(recs)
@@ -352,7 +358,7 @@ def test_a_trial_whose_phase_event_never_comes_finishes_after_the_wait(
     w = writer()
     recorder = make_recorder()
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)
     w.write_many(recs)
@@ -376,7 +382,7 @@ def test_records_lost_in_the_ring_come_from_the_trial_log_or_are_a_recorded_gap(
     w = writer(capacity=64)
     recorder = make_recorder()
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)
     if with_log:
@@ -486,7 +492,7 @@ def test_a_controller_that_dies_mid_trial_faults_it_with_what_arrived(
     w = writer()
     recorder = make_recorder()
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)
     publish(w, recs[:260])
@@ -509,7 +515,7 @@ def test_stop_writes_everything_queued(
     w = writer()
     recorder = make_recorder(flush_s=60.0)  # nothing would be written before stop
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)[:300]
     publish(w, recs)

@@ -4,13 +4,25 @@ of a record or a phase event shows a change first (the reader thread only)."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 
-from controller.wire import PHASE
+from controller.wire import PHASE, TrialPhase
 from server.recorder.clock import ClockMap
 from server.recorder.listener import PhaseChange
+
+
+def runs_trial(status: Mapping[str, Any], trial_id: int | None = None) -> bool:
+    """Whether the controller's status document shows a trial under way (TrialPhase.running;
+    with `trial_id`, that trial)."""
+    if trial_id is not None and status.get("trial_id") != trial_id:
+        return False
+    try:
+        return TrialPhase.from_label(str(status.get("phase"))).running
+    except ValueError:  # no phase, or one this server does not know
+        return False
 
 
 class PhaseTracker:

@@ -24,7 +24,7 @@ from server.recorder.clock import ClockMap
 from server.recorder.errors import LastError
 from server.recorder.listener import RecorderListener
 from server.recorder.open_trials import OpenTrials
-from server.recorder.phases import PhaseTracker
+from server.recorder.phases import PhaseTracker, runs_trial
 from server.recorder.routing import TrialRouter
 from server.recorder.work import EventRow, FinishTrial, StoreEvent, WorkItem, event_row
 
@@ -350,9 +350,8 @@ class Reader:
         if doc is None:
             self._check_recovered_timeout()
             return
-        running = _runs_a_trial(doc)
         for trial_id in unconfirmed:
-            if running and doc.get("trial_id") == trial_id:
+            if runs_trial(doc, trial_id):
                 continue
             self._abandon(
                 trial_id, "not finished when the server stopped; the controller no longer runs it"
@@ -367,11 +366,3 @@ class Reader:
                 trial_id,
                 "not finished when the server stopped; no controller came back to finish it",
             )
-
-
-def _runs_a_trial(status: dict[str, Any]) -> bool:
-    """Whether the controller's status document shows a trial under way."""
-    try:
-        return TrialPhase.from_label(str(status.get("phase"))).running
-    except ValueError:
-        return False

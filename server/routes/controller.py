@@ -12,29 +12,27 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter
 
 from controller import __version__
 from server.deps import ControllerCommandsDep, StationDep
 from server.errors import Conflict
-from server.schemas import CommandResult, ControllerPublic, EstopBody
+from server.schemas import CommandResult, ControllerPublic, EstopBody, HealthPublic
 from server.supervisor import SupervisorState
 
 public_router = APIRouter(tags=["health"])
 router = APIRouter(prefix="/controller", tags=["controller"])
 
 
-@public_router.get("/health")
-def health(station: StationDep) -> dict[str, Any]:
+@public_router.get("/health", response_model=HealthPublic)
+def health(station: StationDep) -> HealthPublic:
     sup = station.supervisor
-    return {
-        "status": "ok",
-        "version": __version__,
-        "controller": (sup.state if sup is not None else SupervisorState.DISABLED).value,
-        "recorder_attached": station.recorder.attached,
-    }
+    return HealthPublic(
+        status="ok",
+        version=__version__,
+        controller=(sup.state if sup is not None else SupervisorState.DISABLED).value,
+        recorder_attached=station.recorder.attached,
+    )
 
 
 @router.get("", response_model=ControllerPublic)
