@@ -204,8 +204,8 @@ def test_kill_9_of_the_server_mid_trial_loses_no_sample(
     ctl_pid = client.get("/api/controller").json()["supervisor"]["pid"]
     client.post(f"/api/trials/{trial_id}/arm").raise_for_status()
     wait_phase(client, ("driving", "contact", "target"))  # mid-trial
-    before = client.get(f"/api/trials/{trial_id}").json()
-    assert before["status"] == "running"
+    # The reader sees Driving first; the writer marks the trial running a moment later.
+    before = wait_trial(client, trial_id, ("running",), timeout_s=5.0)
     server.kill()  # no shutdown, no flush: the recorder's unwritten chunk is gone
     deadline = time.monotonic() + 15
     while time.monotonic() < deadline:  # the controller follows (death signal): a safe stop
