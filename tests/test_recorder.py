@@ -18,13 +18,13 @@ from typing import Any
 import numpy as np
 import pytest
 from sqlalchemy import select
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
 from controller.stream import StreamWriter, stream_name
 from controller.trialfile import TrialWriter
 from controller.triallog import log_path
 from controller.wire import EVENT_DTYPE, EventKind, TrialPhase, empty_records, encode_text
-from server import recorder as recorder_module
 from server.db import make_sessionmaker
 from server.models import (
     Event,
@@ -37,7 +37,15 @@ from server.models import (
     TrialStatus,
 )
 from server.models import EventKind as DbEventKind
-from server.recorder import GAP_REASON, PhaseChange, Recorder, RecorderListener, truth_onset
+from server.recorder import (
+    GAP_REASON,
+    PhaseChange,
+    Recorder,
+    RecorderListener,
+    routing,
+    trial_logs,
+    truth_onset,
+)
 from server.samples import append_samples, load_samples, sample_gaps
 
 FIRST_SEQ = 1000
@@ -201,6 +209,12 @@ def wait_for(condition: Callable[[], Any], timeout_s: float = 10.0) -> Any:
     raise AssertionError("condition not met in time")
 
 
+def attached(recorder: Recorder, w: StreamWriter) -> None:
+    """Wait for the recorder to attach, the writer beating meanwhile as a live controller
+    does (a segment whose heartbeat is older than 1 s is a dead controller's)."""
+    wait_for(lambda: w.beat() or recorder.attached)
+
+
 def trial_row(engine: Any, trial_id: int) -> Trial:
     with Session(engine) as s:
         trial = s.get(Trial, trial_id)
@@ -250,7 +264,7 @@ def test_every_sample_of_the_trial_is_stored_and_the_trial_finished(
     listener = Collect()
     recorder = make_recorder(listener=listener)
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     other = script(trial_id + 100)[:50]  # records of a trial nobody opened: not stored
     other["seq"] += 5000
@@ -304,11 +318,11 @@ def test_a_trial_finishes_only_once_its_late_phase_event_is_in(
     """The controller publishes a cycle's record before its events, and the reader may see
     them a poll apart: the trial's last record waits for its phase event (the reason, and a
     finished trial has its events stored)."""
-    monkeypatch.setattr(recorder_module, "FINISH_WAIT_S", 30.0)
+    monkeypatch.setattr(routing, "FINISH_WAIT_S", 30.0)
     w = writer()
     recorder = make_recorder()
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)
     evs = phase_events(recs)
@@ -340,11 +354,11 @@ def test_a_trial_whose_phase_event_never_comes_finishes_after_the_wait(
     make_recorder: Callable[..., Recorder],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setattr(recorder_module, "FINISH_WAIT_S", 0.3)
+    monkeypatch.setattr(routing, "FINISH_WAIT_S", 0.3)
     w = writer()
     recorder = make_recorder()
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)
     w.write_many(recs)
@@ -368,7 +382,7 @@ def test_records_lost_in_the_ring_come_from_the_trial_log_or_are_a_recorded_gap(
     w = writer(capacity=64)
     recorder = make_recorder()
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)
     if with_log:
@@ -429,11 +443,10 @@ def test_recovery_reads_a_growing_log_once(
     reading may be older than the file. What it stores and the outcome it decides come from
     one reading, so a trial is never finished from a later reading with none of its samples
     (seen once in the full suite before the fix)."""
-    from server import recorder as recorder_module
 
     recs = script(trial_id)
     path = write_log(data_dir, trial_id, recs[: DONE_AT + 1], finish=True)
-    real = recorder_module.read_trial
+    real = trial_logs.read_trial
     calls: list[int] = []
 
     def growing(p: Any) -> Any:  # the first reading sees the file before its first flush
@@ -443,7 +456,7 @@ def test_recovery_reads_a_growing_log_once(
             trial.records, trial.trailer = trial.records[:0], {}
         return trial
 
-    monkeypatch.setattr(recorder_module, "read_trial", growing)
+    monkeypatch.setattr(trial_logs, "read_trial", growing)
     make_recorder(recovery_attach_s=0.3).start()
     done = wait_for(lambda: finished(engine, trial_id))
     got = stored(engine, trial_id)
@@ -479,7 +492,7 @@ def test_a_controller_that_dies_mid_trial_faults_it_with_what_arrived(
     w = writer()
     recorder = make_recorder()
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)
     publish(w, recs[:260])
@@ -502,7 +515,7 @@ def test_stop_writes_everything_queued(
     w = writer()
     recorder = make_recorder(flush_s=60.0)  # nothing would be written before stop
     recorder.start()
-    wait_for(lambda: recorder.attached)
+    attached(recorder, w)
     recorder.open_trial(trial_id, None)
     recs = script(trial_id)[:300]
     publish(w, recs)
@@ -522,3 +535,81 @@ def test_another_stations_unfinished_trial_is_left_alone(
     assert recorder.sync()
     assert trial_row(engine, trial_id).status is TrialStatus.ARMED
     assert len(stored(engine, trial_id)) == 0 and trial_id not in recorder.open_trials
+
+
+# ---------------------------------------------------------------------------- the seams
+
+
+def test_a_finish_that_failed_is_applied_again_whole(
+    engine: Any, trial_id: int, data_dir: Path, tmp_path: Path
+) -> None:
+    """The writer applies an item whole or leaves it appliable: a finish whose database was
+    gone keeps its samples pending, and the same item applied again stores and finishes."""
+    from server.db import make_engine
+    from server.recorder.errors import LastError
+    from server.recorder.open_trials import OpenTrials
+    from server.recorder.recovery import Recovery
+    from server.recorder.store import TrialStore
+    from server.recorder.work import FinishTrial, OpenTrial, Records
+    from server.recorder.writer import Writer
+
+    listener = Collect()
+    good = make_sessionmaker(engine)
+    store = TrialStore(good, data_dir / "trials", listener, LastError())
+    writer = Writer(store, Recovery(good, store, OpenTrials(), "test"), flush_s=60.0)
+    recs = script(trial_id)[: DONE_AT + 1]
+    writer.apply(OpenTrial(trial_id, None))
+    writer.apply(Records(trial_id, recs))
+    finish = FinishTrial(trial_id, TrialStatus.COMPLETED, "done")
+    gone = make_engine(f"sqlite:///{tmp_path / 'empty.db'}")
+    store.sessions = make_sessionmaker(gone)
+    with pytest.raises(OperationalError):  # an empty database: no tables
+        writer.apply(finish)
+    gone.dispose()
+    assert trial_row(engine, trial_id).status is TrialStatus.ARMED and not listener.updates
+    store.sessions = good
+    assert writer.apply(finish)  # the same item, again
+    done = trial_row(engine, trial_id)
+    assert done.status is TrialStatus.COMPLETED and done.n_samples == len(recs)
+    assert stored(engine, trial_id).tobytes() == recs.tobytes()
+    assert listener.updates == [(trial_id, TrialStatus.COMPLETED)]
+    writer.apply(finish)  # a third time: finished already, nothing changes
+    assert listener.updates == [(trial_id, TrialStatus.COMPLETED)]
+
+
+def test_open_trials_are_shared_state_with_one_running_mark_per_opening() -> None:
+    from server.recorder.open_trials import OpenTrials
+
+    trials = OpenTrials()
+    trials.recovered([(3, 30), (4, None)])
+    assert trials.ids == {3, 4} and trials.unconfirmed() == [3, 4] and trials.session_of(3) == 30
+    trials.open(5, 50)
+    assert trials.first_running(5) and not trials.first_running(5)
+    trials.discard(5)
+    trials.open(5, 50)  # armed again after a failed arm: its running is news again
+    assert trials.first_running(5)
+    trials.close(3)
+    assert trials.unconfirmed() == [4] and 3 not in trials
+    assert trials.close_all() == [4, 5] and not trials and trials.unconfirmed() == []
+
+
+def test_phases_come_from_whichever_of_record_or_event_is_first() -> None:
+    from server.recorder.clock import ClockMap
+    from server.recorder.phases import PhaseTracker
+
+    changes: list[PhaseChange] = []
+    clock = ClockMap(time_scale=2.0)
+    tracker = PhaseTracker(clock, changes.append)
+    recs = script(9)
+    clock.observe(5_000_000_000, float(recs["t_s"][0]))
+    tracker.phase_event(9, 2, int(recs["seq"][10]), float(recs["t_s"][10]), 0.0, 1, "armed")
+    tracker.records(recs[:150], seen_ns=2)  # ARMED again in the records: no second change
+    assert [(c.phase, c.previous, c.text) for c in changes] == [(2, 0, "armed"), (3, 2, "")]
+    assert changes[0].event_mono_ns == clock.mono_ns(float(recs["t_s"][10]))
+    assert tracker.armed_t_s == float(recs["t_s"][10]) and tracker.label == 1
+    tracker.records(recs[150:], seen_ns=3)
+    assert [c.phase for c in changes] == [code for _, code in PHASES][1:]
+    tracker.reset()
+    tracker.seed(recs[:50])  # attaching: where the stream is, no change reported
+    assert (tracker.phase, len(changes)) == (2, len(PHASES) - 1)
+    assert tracker.current(recs[49]).previous == -1
