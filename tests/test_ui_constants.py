@@ -77,13 +77,9 @@ HAND_COPIES = (
     "=== 4401",
     '"Idle", "Driving", "Contact"',
 )
-NOT_YET = {"console-plot.js", "console-review.js"}
-"""Rewritten onto uPlot meanwhile (issue 11): they take the constants in that change."""
 
 
-@pytest.mark.parametrize(
-    "path", sorted(p for p in UI.glob("*.js") if p.name not in NOT_YET), ids=lambda p: p.name
-)
+@pytest.mark.parametrize("path", sorted(UI.glob("*.js")), ids=lambda p: p.name)
 def test_no_ui_file_keeps_a_hand_copy(path: Path) -> None:
     text = path.read_text(encoding="utf-8")
     found = [copy for copy in HAND_COPIES if copy in text]

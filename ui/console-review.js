@@ -5,12 +5,13 @@
 
 import { act, api, dateTime, go, h, num, setText, showError, subtaskName, toast } from "./console-core.js";
 import { MARKER_COLORS, SIGNAL_COLORS, TracePlot } from "./console-plot.js";
+import { PHASE, SUBTASKS, SUBTASK_UNKNOWN } from "./generated/wire.js";
 
 const FIELDS = "seq,t_s,f_h_n,f_int_n,v_mps,v_ref_mps,p_idle,p_driving,p_contact,raw_label,label,truth,b_nspm,alpha,depth_m,phase";
 const MAX_POINTS = 6000;
-const TARGET_PHASE = 5;
+const TARGET_PHASE = PHASE.TARGET;
 const AUTHOR_KEY = "phrilab.reviewAuthor";
-const SUBTASK_TICKS = { "-1": "?", 0: "Idle", 1: "Driving", 2: "Contact" };
+const SUBTASK_TICKS = Object.fromEntries([[SUBTASK_UNKNOWN, "?"], ...SUBTASKS.map((name, code) => [code, name[0].toUpperCase() + name.slice(1)])]);
 
 const PANELS = [
   { title: "Forces", unit: "N", weight: 1.3, series: [
