@@ -73,14 +73,15 @@ def _table(head: Sequence[str] | None, rows: Iterable[Sequence[str]], left: int 
     return "\n".join(out)
 
 
-def _scale(key: str) -> tuple[float, str]:
-    """Velocities are shown in mm/s (the tables' files keep SI)."""
+def display_scale(key: str) -> tuple[float, str]:
+    """(factor, unit) to show a value of metric `key` in: velocities in mm/s (the files, the
+    API and the --json document keep SI); the report and the console's Results page."""
     unit = METRIC_UNITS.get(key, "")
     return (1000.0, "mm/s") if unit == "m/s" else (1.0, unit)
 
 
 def _mean_ci(cell: dict[str, Any], key: str) -> str:
-    k, _ = _scale(key)
+    k, _ = display_scale(key)
     mean, lo, hi = cell.get("mean"), cell.get("ci_low"), cell.get("ci_high")
     if mean is None:
         return "–"
@@ -93,7 +94,7 @@ def main_table(a: StudyAnalysis, metrics: Sequence[tuple[str, str]]) -> str:
     doc = a.document
     head = ["condition", "participants", "trials", "excluded"]
     for key, title in metrics:
-        head += [f"{_e(title)} [{_e(_scale(key)[1])}]", f"vs {_e(a.reference)}"]
+        head += [f"{_e(title)} [{_e(display_scale(key)[1])}]", f"vs {_e(a.reference)}"]
     rows = []
     for c in a.conditions:
         cell = doc["conditions"][c]
@@ -332,11 +333,14 @@ def report_html(a: StudyAnalysis) -> str:
                 "participant",
                 "condition",
                 "trials",
-                *(f"{_e(k)} [{_e(_scale(k)[1])}]" for k in METRIC_KEYS),
+                *(f"{_e(k)} [{_e(display_scale(k)[1])}]" for k in METRIC_KEYS),
             ],
             (
                 [_e(r["participant"]), _e(r["condition"]), _e(r["n_trials"])]
-                + [_num(None if r.get(k) is None else r[k] * _scale(k)[0]) for k in METRIC_KEYS]
+                + [
+                    _num(None if r.get(k) is None else r[k] * display_scale(k)[0])
+                    for k in METRIC_KEYS
+                ]
                 for r in a.participant_means
             ),
             left=2,

@@ -7,7 +7,8 @@
     # uvicorn.run(app) -- `phrilab serve` does this (server.serve), after migrating the database
 
 The app owns a `server.station.Station` (app.state.station); its lifespan starts the station
-and stops it in the safe order.
+and stops it in the safe order. The protocols' Results (server.results, app.state.results)
+read the station's database.
 
 HTTP API under /api (OpenAPI at /openapi.json, docs at /docs); every route but
 GET /api/health needs `Authorization: Bearer TOKEN`. Pages: / (operator console), /prompt
@@ -29,6 +30,7 @@ from controller import __version__
 from server.deps import require_operator
 from server.errors import add_error_handlers
 from server.middleware import BodyLimit
+from server.results import StudyResults
 from server.routes import (
     conditions,
     export,
@@ -37,6 +39,7 @@ from server.routes import (
     pages,
     participants,
     protocols,
+    results,
     sessions,
     trials,
     ws,
@@ -55,6 +58,7 @@ API_ROUTERS = (
     export,
     labels,
     models,
+    results,
 )
 """Route modules mounted under /api behind the operator token, each with `router`."""
 
@@ -62,6 +66,10 @@ API_ROUTERS = (
 def create_app(settings: Settings, options: ServerOptions | None = None) -> FastAPI:
     """The station's app. Nothing starts until its lifespan runs (uvicorn, TestClient)."""
     station = Station(settings, options or ServerOptions())
+    # The analysis never runs while this station records a trial (GIL, CPU: server.results).
+    study_results = StudyResults(
+        station.sessions, busy=lambda: station.feed.summary["trial"] is not None
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -69,6 +77,7 @@ def create_app(settings: Settings, options: ServerOptions | None = None) -> Fast
         try:
             yield
         finally:
+            study_results.close()
             await station.shutdown()
 
     app = FastAPI(
@@ -80,6 +89,7 @@ def create_app(settings: Settings, options: ServerOptions | None = None) -> Fast
     app.state.station = station
     app.state.operator_token = station.operator_token
     app.state.ui_dir = Path(station.options.ui_dir)
+    app.state.results = study_results
     add_error_handlers(app)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 

@@ -8,6 +8,7 @@
 - `OperatorDep`: the operator token check (`Authorization: Bearer TOKEN`, constant-time).
 - `StationDep`: the app's Station; `SessionServiceDep`, `TrialServiceDep`,
   `ControllerCommandsDep`: its services.
+- `ResultsDep`: the protocols' Results (server.results.StudyResults, `app.state.results`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import Session
 
 from server.controller_commands import ControllerCommands
+from server.results import StudyResults
 from server.session_service import SessionService
 from server.station import Station
 from server.trial_service import TrialService
@@ -47,6 +49,11 @@ def get_trial_service(station: Annotated[Station, Depends(get_station)]) -> Tria
 
 def get_commands(station: Annotated[Station, Depends(get_station)]) -> ControllerCommands:
     return station.commands
+
+
+def get_results(request: Request) -> StudyResults:
+    results: StudyResults = request.app.state.results
+    return results
 
 
 def token_matches(given: str | None, expected: str) -> bool:
@@ -83,4 +90,5 @@ SessionDep = Annotated[Session, Depends(get_db)]
 SessionServiceDep = Annotated[SessionService, Depends(get_session_service)]
 TrialServiceDep = Annotated[TrialService, Depends(get_trial_service)]
 ControllerCommandsDep = Annotated[ControllerCommands, Depends(get_commands)]
+ResultsDep = Annotated[StudyResults, Depends(get_results)]
 OperatorDep = Annotated[None, Depends(require_operator)]

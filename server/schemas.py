@@ -4,14 +4,15 @@
     ParticipantPublic  (one, in responses)       ParticipantsPublic(data, count)
 
 and the same pattern for protocols, sessions and trials, plus the bodies of the trial and
-controller actions. Units are in the field names (`target_depth_m`, `surface_x_m`); every
-time is timezone-aware UTC. Condition snapshots are the canonical dicts of
-`controller.conditions.Condition.to_dict()`.
+controller actions, and a protocol's Results (ResultsPublic). Units are in the field names
+(`target_depth_m`, `surface_x_m`); every time is timezone-aware UTC. Condition snapshots are
+the canonical dicts of `controller.conditions.Condition.to_dict()`.
 """
 
 from __future__ import annotations
 
 from datetime import datetime
+from enum import StrEnum
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -565,3 +566,181 @@ class ControllerPublic(BaseModel):
 class CommandResult(BaseModel):
     command: str
     result: dict[str, Any]
+
+
+# ---------------------------------------------------------------------------- results
+
+
+class ResultsState(StrEnum):
+    """Where a protocol's Results stand (GET /api/protocols/{id}/results `state`)."""
+
+    EMPTY = "empty"
+    """No session of the protocol yet: nothing to analyse."""
+    COMPUTING = "computing"
+    """The analysis of the data as they are now runs (a thread of the server)."""
+    WAITING = "waiting"
+    """The data changed but the analysis waits: a trial runs on the station, or another
+    protocol's analysis is computing."""
+    READY = "ready"
+    """`analysis` is of the data as they are now."""
+    FAILED = "failed"
+    """The analysis of the data as they are now failed: `error` says why."""
+
+
+class MetricPublic(BaseModel):
+    """A metric of the trial table (analysis.metrics), as the Results page shows it."""
+
+    key: str
+    label: str
+    """The paper's symbol and subtask for its four metrics, else the key."""
+    unit: str
+    """SI unit of the values in this response."""
+    display_unit: str
+    display_scale: float
+    """Multiply by this to show the value in display_unit (velocities in mm/s)."""
+    meaning: str
+    paper: bool
+    """One of the paper's four performance metrics (its Fig. perfmetrics, in its order)."""
+
+
+class SessionProgressPublic(BaseModel):
+    session: int
+    participant: str
+    status: str | None
+    slots: int
+    valid_slots: int
+    """Slots with an attempt that counts."""
+    attempts: int
+
+
+class ConditionSummaryPublic(BaseModel):
+    """A condition and metric: the population mean over participants' means and its 95 % t
+    interval (SI unit of the metric; null where it does not exist)."""
+
+    condition: str
+    metric: str
+    unit: str
+    n_participants: int
+    mean: float | None
+    sd: float | None
+    ci_low: float | None
+    ci_high: float | None
+    relative_change_vs_reference: float | None
+
+
+class AnovaPublic(BaseModel):
+    """One-way repeated-measures ANOVA of a metric over the complete participants."""
+
+    metric: str
+    n_participants: int
+    f: float | None
+    df1: float
+    df2: float
+    p: float | None
+    eps_gg: float | None
+    p_gg: float | None
+    eps_hf: float | None
+    p_hf: float | None
+    partial_eta_squared: float | None
+
+
+class PairwisePublic(BaseModel):
+    """A paired t-test between two conditions, Bonferroni-adjusted, with Cohen's d_z."""
+
+    metric: str
+    a: str
+    b: str
+    n_participants: int
+    mean_difference: float | None
+    t: float | None
+    df: int
+    p: float | None
+    p_bonferroni: float | None
+    dz: float | None
+    significant: bool
+    """p_bonferroni below the paper's threshold (`significance_p`)."""
+
+
+class ExcludedPublic(BaseModel):
+    """An attempt that does not count, and why (analysis.trials)."""
+
+    participant: str
+    session: int
+    condition: str
+    slot: int
+    """1-based."""
+    attempt: int
+    reason: str | None
+
+
+class FigurePublic(BaseModel):
+    name: str
+    title: str
+    caption: str
+    png_url: str
+    svg_url: str
+
+
+class AnalysisPublic(BaseModel):
+    """What `phrilab analyze` computes for the protocol (analysis.analyze.StudyAnalysis)."""
+
+    created_utc: str
+    software_version: str
+    """phrilab version of the analysis."""
+    data_software_versions: list[str]
+    """phrilab versions that recorded the data."""
+    order_policy: str
+    seed: int | None
+    conditions: list[str]
+    """In protocol order."""
+    reference: str
+    """The condition effects are relative to (C1, else the first condition)."""
+    significance_p: float
+    metrics: list[MetricPublic]
+    n_attempts: int
+    n_valid: int
+    sessions: list[SessionProgressPublic]
+    n_sessions_completed: int
+    order_balance: dict[str, dict[str, int]]
+    """Slot (1-based) -> condition -> sessions that ran it there: the order policy's
+    balance."""
+    condition_summary: list[ConditionSummaryPublic]
+    anova: list[AnovaPublic]
+    pairwise: list[PairwisePublic]
+    anova_participants: list[str]
+    dropped: dict[str, list[str]]
+    """Participants left out of the ANOVA -> the conditions they lack a valid trial in."""
+    notes: list[str]
+    excluded: list[ExcludedPublic]
+    figures: list[FigurePublic]
+    document: dict[str, Any]
+    """The `phrilab analyze --json` document."""
+
+
+class ComputingPublic(BaseModel):
+    started_at: datetime
+    done: int
+    """Trials evaluated so far (then the figures are drawn)."""
+    total: int
+
+
+class ResultsPublic(BaseModel):
+    """A protocol's Results: the newest analysis, and whether it is of the data as they
+    are now (`revision`)."""
+
+    protocol_id: int
+    protocol_name: str
+    state: ResultsState
+    detail: str
+    """The state in words."""
+    revision: str
+    """Fingerprint of the data the analysis reads, as they are now."""
+    computed_revision: str | None
+    stale: bool
+    """`analysis` is of older data (a newer one is computing, waiting or failed)."""
+    computed_at: datetime | None
+    compute_s: float | None
+    """How long the analysis took, s (wall clock)."""
+    computing: ComputingPublic | None
+    error: str | None
+    analysis: AnalysisPublic | None
