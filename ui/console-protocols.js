@@ -116,7 +116,10 @@ export function mount(root) {
     h("td", h("strong", p.name), h("div.muted.small", `${p.conditions.map((c) => c.name).join(", ")} · ${dateTime(p.created_at)}`)),
     h("td.num", `${p.n_slots}`),
     h("td", p.order_policy),
-    h("td", p.locked ? h("span.badge", { dataset: { tone: "idle" }, title: "A session uses it" }, "locked") : ""))));
+    h("td.nowrap", p.locked ? [
+      h("span.badge", { dataset: { tone: "idle" }, title: "A session uses it" }, "locked"), " ",
+      h("a", { href: `#/results/${p.id}`, title: "This protocol's results", onclick: (e) => e.stopPropagation() }, "Results"),
+    ] : ""))));
     if (!protocols.length) list.append(h("tr", h("td.empty", { colSpan: 4 }, "No protocols yet.")));
   }
 

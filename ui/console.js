@@ -1,5 +1,6 @@
 // The operator console's entry point: sign-in, the header (station, safety and trial state, the
-// E-STOP on every page), hash routing between pages, and the keyboard shortcuts.
+// E-STOP on every page), hash routing between pages (#/station … #/results/3), and the keyboard
+// shortcuts.
 //
 // Pages are modules (console-<page>.js) exporting mount(root, params) -> a controller with any
 // of unmount(), onMessage(msg) (every operator WebSocket message, "state" 10 times a second),
@@ -16,10 +17,11 @@ import * as session from "./console-session.js";
 import * as review from "./console-review.js";
 import * as models from "./console-models.js";
 import * as exporter from "./console-export.js";
+import * as results from "./console-results.js";
 import { CONTROLLER_PROCESS, ESTOP_BIT, MESSAGE, PHASE, PHASES, SAFETY_NAMES, SUPERVISOR, TRIAL_STATUS } from "./generated/wire.js";
 
-const PAGES = { station, participants, protocols, session, review, models, export: exporter };
-const ORDER = ["station", "participants", "protocols", "session", "review", "models", "export"];
+const PAGES = { station, participants, protocols, session, review, models, export: exporter, results };
+const ORDER = ["station", "participants", "protocols", "session", "review", "models", "export", "results"];
 const DEPTH_PHASES = new Set([PHASES[PHASE.CONTACT], PHASES[PHASE.TARGET]]);
 
 const $ = (id) => document.getElementById(id);
@@ -225,7 +227,7 @@ function onKeyDown(event) {
     $("help").showModal();
     return;
   }
-  if (/^[1-7]$/.test(event.key)) {
+  if (/^[1-8]$/.test(event.key)) {
     event.preventDefault();
     go(`#/${ORDER[Number(event.key) - 1]}`);
     return;
