@@ -259,8 +259,12 @@ def iter_samples(session: Session, trial_id: int, batch_chunks: int = 64) -> Ite
         .order_by(SampleChunk.chunk_index)
         .execution_options(yield_per=batch_chunks)
     )
-    for data in session.scalars(query):
-        yield decode_chunk(data)
+    result = session.scalars(query)
+    try:
+        for data in result:
+            yield decode_chunk(data)
+    finally:  # a bad chunk, or a reader that stops early: the server-side cursor closes now
+        result.close()
 
 
 def load_samples(session: Session, trial_id: int) -> np.ndarray:

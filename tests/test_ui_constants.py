@@ -76,6 +76,8 @@ HAND_COPIES = (
     '["armed", "running"]',
     "=== 4401",
     '"Idle", "Driving", "Contact"',
+    "const RESULTS_STATE =",
+    '"computing", "waiting"',
 )
 
 
