@@ -21,7 +21,14 @@ from server.priority import BACKGROUND_NICE, background_cpu
 
 TOKEN = "results-test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-FIGURES = {"sample_trial", "time_normalised", "metric_bars", "spectra", "passivity", "stability_map"}
+FIGURES = {
+    "sample_trial",
+    "time_normalised",
+    "metric_bars",
+    "spectra",
+    "passivity",
+    "stability_map",
+}
 
 
 @pytest.fixture
