@@ -639,8 +639,9 @@ def analyze_source(
         named = "; ".join(f"{p} (no valid trial in {', '.join(c)})" for p, c in lacking.items())
         notes.append(f"dropped from the ANOVA and pairwise tests: {named}")
     if len(complete) < 2:
+        have_all = [p for p in participants if p not in lacking]  # also a lone one: no ANOVA
         notes.append(
-            f"no ANOVA: {len(complete)} participant(s) have a valid trial in every condition "
+            f"no ANOVA: {len(have_all)} participant(s) have a valid trial in every condition "
             "(2 needed)"
         )
     n_excluded = len(excluded(rows))

@@ -316,6 +316,7 @@ class StudyResults:
                 revision, _ = data_revision(db, entry.protocol_id)
                 run.revision = revision
                 source = DatabaseSource.from_session(db, protocol=entry.protocol_id)
+                run.total = source.n_trials
                 analysis = analyze_source(
                     source, figures=True, progress=lambda i, n: self._progress(run, i, n)
                 )
@@ -351,10 +352,12 @@ class StudyResults:
             state, detail = ResultsState.EMPTY, "no session of this protocol yet"
         elif run is not None:
             state = ResultsState.COMPUTING
-            if run.total and run.done >= run.total:
+            if not run.total:
+                detail = "computing: reading the trials"
+            elif run.done >= run.total:
                 detail = f"computing: {run.total} trials evaluated, drawing the figures"
             else:
-                detail = f"computing: {run.done} of {run.total or '…'} trials evaluated"
+                detail = f"computing: {run.done} of {run.total} trials evaluated"
         elif entry.analysis_revision == entry.revision:
             state, detail = ResultsState.READY, "up to date"
         elif entry.error_revision == entry.revision:

@@ -518,3 +518,152 @@ def test_review_plot_draws_zooms_and_moves_onsets(browser: Any, station: Any) ->
     page.mouse.move(box["x"] + box["width"] * 0.5, box["y"] + 60)  # after a drag, reading again
     c.expect("#rv-readout").to_contain_text("F_int")
     assert not c.errors, c.errors
+
+
+# ---------------------------------------------------------------------------- results
+
+RESULTS_TIME_SCALE = "8"
+"""The Results test only needs finished sessions: trials run as fast as the recorder keeps up."""
+ANALYSIS_MS = 120_000
+"""Longest wait for an analysis: seconds of CPU, on a machine other jobs keep busy."""
+# What the Results page shows, read from the page: per condition and metric the first number
+# of the mean [CI] cell (display units), the figures drawn, the states the page went through.
+RESULTS_STATE_JS = """() => {
+  const cells = {};
+  for (const td of document.querySelectorAll("#rs-summary td[data-metric]")) {
+    const c = td.closest("tr").dataset.condition;
+    (cells[c] = cells[c] || {})[td.dataset.metric] = td.querySelector(".mean-ci").textContent;
+  }
+  const figures = [...document.querySelectorAll("#rs-figures img")].map((img) => ({
+    name: img.dataset.name, loaded: img.dataset.loaded === "1", width: img.naturalWidth,
+  }));
+  const anova = [...document.querySelectorAll("#rs-anova tbody tr")].map((tr) => ({
+    metric: tr.dataset.metric, f: tr.children[2].textContent,
+  }));
+  return { cells, figures, anova, states: window.resultsStates || [] };
+}"""
+WATCH_STATES_JS = """() => {
+  window.resultsStates = [];
+  const page = document.getElementById("rs-page");
+  new MutationObserver(() => window.resultsStates.push(page.dataset.state))
+    .observe(page, { attributes: true, attributeFilter: ["data-state"] });
+}"""
+
+
+@pytest.fixture
+def quick_station(serve_process: Any) -> Any:
+    return serve_process(
+        extra=["--sim-participant", "fast", "--time-scale", RESULTS_TIME_SCALE, "--no-realtime"]
+    )
+
+
+def run_session(api: Any, code: str, protocol_id: int, timeout_s: float = 120.0) -> int:
+    """A whole session of `code` through the station's API: every trial armed and recorded by
+    the controller with the simulated robot and participant; the session's id."""
+    made = api.post("/api/participants", json={"code": code, "consented_at": "2025-01-01T00:00Z"})
+    assert made.status_code == 201, made.text
+    session = api.post("/api/sessions", json={"participant_code": code, "protocol_id": protocol_id})
+    assert session.status_code == 201, session.text
+    sid = session.json()["id"]
+    api.post(f"/api/sessions/{sid}/start").raise_for_status()
+    deadline = time.monotonic() + timeout_s
+    while (now := api.get(f"/api/sessions/{sid}").json())["status"] != "completed":
+        assert time.monotonic() < deadline, f"session {sid} stayed {now['status']}"
+        if now["active_trial_id"] is None and now["next_trial_id"] is not None:
+            api.post(f"/api/trials/{now['next_trial_id']}/arm").raise_for_status()
+        time.sleep(0.05)
+    assert all(t["status"] == "completed" for t in now["trials"]), now["trials"]
+    return int(sid)
+
+
+def significant(x: float, digits: int = 4) -> float:
+    return float(f"{x:.{digits}g}")
+
+
+def test_results_page_of_a_protocol_with_two_finished_sessions(
+    browser: Any, quick_station: Any, tmp_path: Path
+) -> None:
+    api = quick_station.client()
+    made = api.post(
+        "/api/protocols",
+        json={"name": "results study", "conditions": ["C1", "C2"], "repetitions": 1, "seed": 5},
+    )
+    assert made.status_code == 201, made.text
+    pid = made.json()["id"]
+    run_session(api, "R01", pid)
+
+    c = open_console(browser, quick_station, f"/?token={quick_station.token}#/results/{pid}")
+    page = c.page
+    page.set_default_timeout(ANALYSIS_MS)
+    c.expect("#rs-page").to_have_attribute("data-state", "ready", timeout=ANALYSIS_MS)
+    c.expect("#rs-progress-line").to_contain_text("1 of 1 sessions completed · 2 of 2 slots valid")
+    c.expect("#rs-notes").to_contain_text("no ANOVA: 1 participant(s)")  # one participant yet
+    c.expect("#rs-anova-none").to_be_visible()
+    first_revision = page.get_attribute("#rs-page", "data-revision")
+
+    # The second session runs while the page is open: the page follows it by itself.
+    page.evaluate(WATCH_STATES_JS)
+    run_session(api, "R02", pid)
+    # Just completed: the page says it computes, over the first session's numbers (stale).
+    c.expect("#rs-page").to_have_attribute("data-state", "computing", timeout=20_000)
+    c.expect("#rs-page").to_have_attribute("data-stale", "1")
+    c.expect("#rs-stale").to_contain_text("before the latest changes")
+    shot(page, "13-results-computing")
+    c.expect("#rs-progress-line").to_contain_text(
+        "2 of 2 sessions completed · 4 of 4 slots valid", timeout=ANALYSIS_MS
+    )
+    c.expect("#rs-page").to_have_attribute("data-state", "ready", timeout=ANALYSIS_MS)
+    assert page.get_attribute("#rs-page", "data-revision") != first_revision
+    results = c.get(f"/api/protocols/{pid}/results")
+    assert results["state"] == "ready" and not results["stale"]
+    a = results["analysis"]
+    c.expect("#rs-status").to_contain_text("Computed")
+    c.expect("#rs-status").to_contain_text("2 sessions, 4 attempts")
+    page.wait_for_function(
+        "n => document.querySelectorAll('#rs-figures img[data-loaded=\"1\"]').length === n",
+        arg=len(a["figures"]),
+    )
+    shown = page.evaluate(RESULTS_STATE_JS)
+    assert {"computing", "waiting"} & set(shown["states"]), shown["states"]
+
+    # The figures: every one the analysis drew, decoded by the browser.
+    assert [f["name"] for f in shown["figures"]] == [f["name"] for f in a["figures"]]
+    assert len(shown["figures"]) == 6
+    assert all(f["loaded"] and f["width"] > 300 for f in shown["figures"]), shown["figures"]
+
+    # The table: each condition's population mean of the paper's four metrics as the API has it.
+    scale = {m["key"]: m["display_scale"] for m in a["metrics"]}
+    paper = [m["key"] for m in a["metrics"] if m["paper"]]
+    assert sorted(shown["cells"]) == ["C1", "C2"]
+    for row in a["condition_summary"]:
+        if row["metric"] not in paper:
+            continue
+        text = shown["cells"][row["condition"]][row["metric"]]
+        mean, _, ci = text.partition(" [")
+        assert float(mean) == significant(row["mean"] * scale[row["metric"]]), (row, text)
+        low, high = (float(x) for x in ci.rstrip("]").split(", "))
+        assert low == significant(row["ci_low"] * scale[row["metric"]])
+        assert high == significant(row["ci_high"] * scale[row["metric"]])
+    # The ANOVA: two participants with both conditions, every metric.
+    assert a["anova_participants"] == ["R01", "R02"]
+    assert len(shown["anova"]) == len(a["anova"]) == 7
+    f_by_metric = {r["metric"]: r["f"] for r in a["anova"]}
+    for r in shown["anova"]:
+        assert float(r["f"]) == significant(f_by_metric[r["metric"]]), r
+    balance = page.locator("#rs-balance tbody tr").all_inner_texts()
+    assert len(balance) == 2 and sum(a["order_balance"]["1"].values()) == 2
+    page.evaluate("window.scrollTo(0, 0)")
+    shot(page, "14-results")
+
+    # Download report: the same analysis as one HTML file.
+    with page.expect_download(timeout=60_000) as download:
+        page.click("#rs-download")
+    name = download.value.suggested_filename
+    assert name.startswith("phrilab-results-results-study-") and name.endswith(".html")
+    path = tmp_path / name
+    download.value.save_as(path)
+    report = path.read_text(encoding="utf-8")
+    assert "Study report: results study" in report
+    assert report.count("data:image/png;base64,") == len(a["figures"])
+    c.toast("Report saved")
+    assert not c.errors, c.errors

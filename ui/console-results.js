@@ -92,11 +92,12 @@ class ResultsPage {
     this.download.addEventListener("click", () => this.downloadReport());
     const reload = h("button", { type: "button", id: "rs-reload" }, "Reload");
     reload.addEventListener("click", () => this.load());
+    this.staleLine = h("p.stale-line", { id: "rs-stale", hidden: true });
     this.body = h("div.results", { id: "rs-body" });
     this.el = h("div.results-page", { id: "rs-page" },
       h("div.page-head.results-head", h("h1", "Results"), this.picker,
         h("div.results-state", this.badge, this.status, this.progress), this.download, reload),
-      this.body);
+      this.staleLine, this.body);
     root.append(this.el);
   }
 
@@ -186,16 +187,20 @@ class ResultsPage {
 
   render(r) {
     const a = r.analysis;
+    const c = r.computing;
     let text = r.detail;
     if (r.state === RESULTS_STATE.READY && a) {
       text = `Computed ${clockTime(r.computed_at)} in ${sig(r.compute_s, 2)} s · ${a.sessions.length} session${a.sessions.length === 1 ? "" : "s"}, ${a.n_attempts} attempts`;
-    } else if (a && r.stale) {
-      text = `${r.detail}. Shown: the results computed ${clockTime(r.computed_at)}, before the latest changes.`;
+    } else if (c) {
+      text = !c.total ? "reading the trials" : c.done < c.total ? `${c.done} of ${c.total} trials evaluated` : `${c.total} trials evaluated, drawing the figures`;
     }
     this.setState(r.state, text);
+    this.staleLine.hidden = !(a && r.stale);
+    if (a && r.stale) {
+      setText(this.staleLine, `Shown below: the results computed ${clockTime(r.computed_at)}, before the latest changes to the data.`);
+    }
     this.el.dataset.revision = r.computed_revision || "";
     this.el.dataset.stale = r.stale ? "1" : "0";
-    const c = r.computing;
     this.progress.hidden = !c;
     if (c && c.total) this.progress.value = c.done / c.total;
     else this.progress.removeAttribute("value");
