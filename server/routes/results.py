@@ -14,7 +14,7 @@ figures and the report are those of the newest analysis (409 before there is one
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from fastapi import APIRouter
 from fastapi.responses import HTMLResponse, Response
@@ -27,7 +27,9 @@ from server.schemas import Message, ResultsPublic
 router = APIRouter(prefix="/protocols/{protocol_id}/results", tags=["results"])
 
 MEDIA_TYPES = {"png": "image/png", "svg": "image/svg+xml"}
-NOT_YET = {409: {"model": Message, "description": "not computed yet"}}
+NOT_YET: dict[int | str, dict[str, Any]] = {
+    409: {"model": Message, "description": "not computed yet"}
+}
 PRIVATE = {"Cache-Control": "private, no-cache"}
 
 
