@@ -29,15 +29,17 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final, TypeVar
+from typing import Any, TypeVar
 
 import msgspec
 
 from controller.admittance import SUPPORTED_RATES_HZ, check_rate
 from controller.drivers.registry import robot_kind, sensors_kind
+from controller.drivers.sim import PARTICIPANTS, SimRobotConfig
 from controller.errors import InputError
 from controller.loop import LoopConfig, LoopSettings
 from controller.safety import SafetyLimits
@@ -54,19 +56,19 @@ __all__ = [
     "save_config",
 ]
 
-PARTICIPANTS: Final = ("population", "fast")
 T = TypeVar("T")
+_SIM = SimRobotConfig()  # the simulated robot's defaults, defined with it
 
 
 @dataclass(frozen=True)
 class SimSettings:
     """The simulated robot (robot "sim"): workpiece, participant, drill."""
 
-    material: str = "plywood"  # a controller.sim material name or file
-    participant: str = "population"  # "population" (drawn with `seed`) or "fast"
-    seed: int = 1
-    surface_m: float = 0.20  # workpiece surface along X, m
-    rpm: float = 2000.0  # spindle speed, rev/min
+    material: str = _SIM.material  # a controller.sim material name or file
+    participant: str = _SIM.participant  # one of PARTICIPANTS: drawn with `seed`, or the fast one
+    seed: int = _SIM.seed  # the population draw
+    surface_m: float = _SIM.surface_m  # workpiece surface along X, m
+    rpm: float = _SIM.rpm  # spindle speed, rev/min
 
     def __post_init__(self) -> None:
         if self.participant not in PARTICIPANTS:
@@ -145,9 +147,21 @@ def config_from_dict(raw: Any, where: str = "controller config") -> ControllerCo
     return _build(ControllerConfig, raw, where)
 
 
-def save_config(cfg: ControllerConfig, path: str | Path) -> None:
-    """Write the config as JSON (every field)."""
-    Path(path).write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n", encoding="utf-8")
+def save_config(cfg: ControllerConfig, path: str | Path, *, mode: int = 0o600) -> None:
+    """Write the config as JSON (every field), whole or not at all, with permission bits `mode`
+    (by default only its owner may read or change the station's limits)."""
+    p = Path(path)
+    text = json.dumps(config_to_dict(cfg), indent=2) + "\n"
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.chmod(tmp, mode)  # exactly `mode`, whatever the umask
+        os.replace(tmp, p)  # a reader sees the old file or the new one, never half of one
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load_config(path: str | Path) -> ControllerConfig:

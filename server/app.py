@@ -3,7 +3,7 @@
     from server.app import create_app
     from server.settings import get_settings
     from server.station import ServerOptions
-    app = create_app(get_settings(data_dir="data"), ServerOptions(time_scale=4))
+    app = create_app(get_settings(data_dir="data", time_scale=4), ServerOptions())
     # uvicorn.run(app) -- `phrilab serve` does this (server.serve), after migrating the database
 
 The app owns a `server.station.Station` (app.state.station); its lifespan starts the station

@@ -551,6 +551,10 @@ class ControllerPublic(BaseModel):
     supervisor: dict[str, Any]
     """Process state: `state` (disabled, starting, running, restarting, stopping, stopped,
     failed, external), pid, restarts, last exit, log file."""
+    config: dict[str, Any] | None = None
+    """The configuration the controller is started with (DATA/controller.json, every field of
+    controller.config.ControllerConfig: robot, rate_hz, sim, limits, trial, loop, ...); null
+    when this server manages no controller."""
     reachable: bool
     """The stream is attached and its writer is alive."""
     status: dict[str, Any] | None

@@ -94,9 +94,9 @@ def serve(
         if sup is None:
             what = "not managed (--no-controller)"
         else:
-            launch = sup.launch
-            scale = f", time scale {launch.time_scale:g}" if launch.robot == "sim" else ""
-            what = f"{launch.robot} robot at {launch.rate_hz} Hz{scale}: {sup.state.value}" + (
+            cfg = sup.launch.config
+            scale = f", time scale {cfg.time_scale:g}" if cfg.time_scale != 1.0 else ""
+            what = f"{cfg.robot} robot at {cfg.rate_hz:g} Hz{scale}: {sup.state.value}" + (
                 f" (pid {sup.pid})" if sup.pid else ""
             )
         announce(
@@ -108,7 +108,7 @@ def serve(
                 database=shown_db,
                 revision=revision,
                 controller=what,
-                station=options.station,
+                station=settings.station,
                 liveview_url=station.liveview.url if station.liveview is not None else None,
             )
         )

@@ -1,7 +1,7 @@
 """The station: everything one running server owns, built in one place (the composition
 root), started and stopped in the safe order.
 
-    station = Station(get_settings(data_dir="data"), ServerOptions(time_scale=4))
+    station = Station(get_settings(data_dir="data", time_scale=4), ServerOptions())
     await station.startup()      # what the app's lifespan does
     ...
     await station.shutdown()
@@ -19,15 +19,15 @@ from __future__ import annotations
 import asyncio
 import logging
 import secrets
-import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from controller.config import config_to_dict
 from controller.errors import PhrilabError
 from server.console_feed import ConsoleFeed
 from server.controller_commands import ControllerCommands
@@ -49,7 +49,7 @@ from server.priority import prefer_cpu
 from server.prompts import BroadcastHub, ControllerState, PromptHub
 from server.recorder import FLUSH_S, POLL_S, RECOVERY_ATTACH_S, Recorder
 from server.session_service import SessionService
-from server.settings import Settings
+from server.settings import Settings, controller_config
 from server.supervisor import ControllerLaunch, ControllerLink, Supervisor, SupervisorState
 from server.trial_service import TrialService
 
@@ -64,17 +64,11 @@ PROMPT_DETAILS = ("title", "detail", "cause", "id", "trial")
 
 @dataclass(frozen=True)
 class ServerOptions:
-    """What `phrilab serve` adds to Settings: the controller process and the recorder."""
+    """How this server process runs, beyond the station's configuration (server.settings):
+    the controller process on or off, the recorder's timings, the UI, the live view."""
 
     controller: bool = True
     """Start and supervise a controller process (False: API only, e.g. unit tests)."""
-    time_scale: float = 1.0
-    sim_participant: str = "population"
-    sim_material: str = "plywood"
-    sim_seed: int = 1
-    realtime: bool = True
-    station: str = field(default_factory=socket.gethostname)
-    """This station's name (sessions record where they ran)."""
     poll_s: float = POLL_S
     flush_s: float = FLUSH_S
     recovery_attach_s: float = RECOVERY_ATTACH_S
@@ -101,31 +95,20 @@ class Station:
         self.operator_hub = BroadcastHub(max_queue=2000)
         self.prompts = PromptHub(BroadcastHub(latest_only=True), on_screen=self._store_prompt)
         self.prompts.mirrors.append(self._mirror_prompt)
-        time_scale = options.time_scale if settings.robot == "sim" else 1.0
         self.supervisor: Supervisor | None = None
         if options.controller:
             self.supervisor = Supervisor(
-                ControllerLaunch(
-                    data_dir=self.data_dir,
-                    robot=settings.robot,
-                    sensors=settings.sensors,
-                    rate_hz=settings.rate_hz,
-                    time_scale=time_scale,
-                    sim_participant=options.sim_participant,
-                    sim_material=options.sim_material,
-                    sim_seed=options.sim_seed,
-                    realtime=options.realtime,
-                ),
+                ControllerLaunch(controller_config(settings)),
                 on_start=self._controller_started,
                 on_exit=self._controller_exited,
                 ready_timeout_s=options.ready_timeout_s,
             )
         self.link = ControllerLink(self.data_dir, self.supervisor)
         lock = threading.RLock()  # one state change of a session or trial at a time
-        self.feed = ConsoleFeed(self.sessions, options.station, notify=self.operator_hub.publish)
+        self.feed = ConsoleFeed(self.sessions, settings.station, notify=self.operator_hub.publish)
         self.session_service = SessionService(
             self.sessions,
-            station=options.station,
+            station=settings.station,
             lock=lock,
             prompts=self.prompts,
             feed=self.feed,
@@ -141,18 +124,18 @@ class Station:
         self.recorder = Recorder(
             self.sessions,
             self.data_dir,
-            time_scale=time_scale,
+            time_scale=settings.time_scale,
             listener=self.listener,
             poll_s=options.poll_s,
             flush_s=options.flush_s,
             recovery_attach_s=options.recovery_attach_s,
             active_session=self.session_service.active_session_id,
-            realtime=options.realtime and options.controller,
-            station=options.station,
+            realtime=settings.realtime and options.controller,
+            station=settings.station,
         )
         self.trial_service = TrialService(
             self.sessions,
-            station=options.station,
+            station=settings.station,
             lock=lock,
             link=self.link,
             recorder=self.recorder,
@@ -257,6 +240,7 @@ class Station:
         disabled = {"state": SupervisorState.DISABLED.value}
         return {
             "supervisor": sup.info() if sup is not None else disabled,
+            "config": config_to_dict(sup.launch.config) if sup is not None else None,
             "reachable": self.recorder.attached and self.recorder.live()["writer_alive"],
             "status": json_safe(self.recorder.controller_status()),
             "live": self.recorder.live(),

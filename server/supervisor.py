@@ -1,8 +1,9 @@
 """The controller process, supervised: started, watched, restarted when it dies, stopped safely.
 
-    sup = Supervisor(ControllerLaunch(data_dir=Path("data"), time_scale=4, sim_participant="fast"),
+    sup = Supervisor(ControllerLaunch(controller_config(get_settings(time_scale=4))),
                      on_exit=lambda why: ..., on_start=lambda pid: ...)
-    sup.start()                 # a watch thread spawns `phrilab controller ...` and waits for it
+    sup.start()                 # writes DATA/controller.json, spawns `phrilab controller
+                                # --config DATA/controller.json` in a watch thread, waits for it
     sup.wait_ready(20.0)
     link = ControllerLink(data_dir, sup)
     link.request("status")      # ControllerUnavailable (down) or ControllerRefused (said no)
@@ -32,6 +33,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from controller.channel import ChannelClient, ChannelError, ChannelUnavailable, CommandError
+from controller.config import ControllerConfig, save_config
 from controller.errors import PhrilabError
 
 log = logging.getLogger("phrilab.server.supervisor")
@@ -49,6 +51,8 @@ BACKOFF_S = (0.5, 1.0, 2.0, 5.0, 10.0)
 """Waits before successive restarts; back to the first after a run of STABLE_S."""
 STABLE_S = 30.0
 READY_TIMEOUT_S = 20.0
+CONFIG_FILE = "controller.json"
+"""The controller's configuration, in the data directory (written before each start)."""
 
 
 class ControllerUnavailable(PhrilabError):
@@ -72,57 +76,36 @@ class SupervisorState(StrEnum):
 
 @dataclass(frozen=True)
 class ControllerLaunch:
-    """How to start the controller process (the flags of `phrilab controller`)."""
+    """How to start the controller process: its configuration, handed over as a file
+    (DATA/controller.json, only its owner may read it), and `phrilab controller --config FILE`."""
 
-    data_dir: Path
-    robot: str = "sim"
-    sensors: str = "sim"
-    rate_hz: int = 500
-    time_scale: float = 1.0
-    """Sim robot only: run the simulation this much faster than real time."""
-    sim_participant: str = "population"
-    sim_material: str = "plywood"
-    sim_seed: int = 1
-    realtime: bool = True
-    """Ask the OS for real-time priority, affinity and locked memory."""
+    config: ControllerConfig
+    """What the controller runs with (server.settings.controller_config builds it)."""
+
+    @property
+    def data_dir(self) -> Path:
+        return Path(self.config.data_dir)
+
+    @property
+    def config_path(self) -> Path:
+        return self.data_dir / CONFIG_FILE
+
+    @property
+    def log_path(self) -> Path:
+        return self.data_dir / "logs" / "controller.log"
+
+    def write_config(self) -> Path:
+        """Write the config file (mode 0600, replaced whole); its path."""
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        save_config(self.config, self.config_path, mode=0o600)
+        return self.config_path
 
     def controller_argv(self) -> list[str]:
-        argv = [
-            sys.executable,
-            "-m",
-            "phrilab",
-            "controller",
-            "--data-dir",
-            str(Path(self.data_dir).resolve()),
-            "--robot",
-            self.robot,
-            "--sensors",
-            self.sensors,
-            "--rate",
-            str(self.rate_hz),
-        ]
-        if self.robot == "sim":
-            argv += [
-                "--time-scale",
-                repr(float(self.time_scale)),
-                "--sim-participant",
-                self.sim_participant,
-                "--sim-material",
-                self.sim_material,
-                "--sim-seed",
-                str(self.sim_seed),
-            ]
-        if not self.realtime:
-            argv.append("--no-realtime")
-        return argv
+        return [sys.executable, "-m", "phrilab", "controller", "--config", str(self.config_path)]
 
     def argv(self, parent_pid: int) -> list[str]:
         """The full command: the death-signal shim, then the controller."""
         return [sys.executable, "-c", _SHIM, str(parent_pid), *self.controller_argv()]
-
-    @property
-    def log_path(self) -> Path:
-        return Path(self.data_dir) / "logs" / "controller.log"
 
 
 def ping(data_dir: Path, timeout_s: float = 1.0) -> bool:
@@ -156,7 +139,7 @@ class Supervisor:
         ready_timeout_s: float = READY_TIMEOUT_S,
     ) -> None:
         self.launch = launch
-        self.data_dir = Path(launch.data_dir)
+        self.data_dir = launch.data_dir
         self._on_start = on_start or (lambda pid: None)
         self._on_exit = on_exit or (lambda why: None)
         self._restart = restart
@@ -228,9 +211,9 @@ class Supervisor:
         return {
             "state": self._state.value,
             "pid": self.pid,
-            "robot": self.launch.robot,
-            "rate_hz": self.launch.rate_hz,
-            "time_scale": self.launch.time_scale,
+            "robot": self.launch.config.robot,
+            "rate_hz": int(self.launch.config.rate_hz),
+            "time_scale": self.launch.config.time_scale,
             "restarts": self.restarts,
             "started_at": self.started_at.isoformat() if self.started_at else None,
             "last_exit": self.last_exit,
@@ -290,6 +273,7 @@ class Supervisor:
         self._state = SupervisorState.STARTING
         path = self.launch.log_path
         try:
+            self.launch.write_config()  # again each time: the file on disk is what runs
             path.parent.mkdir(parents=True, exist_ok=True)
             self._close_log()
             self._log_file = open(path, "ab")  # kept open while it runs

@@ -98,6 +98,7 @@ class ServeProcess:
         extra: list[str] | None = None,
         token: str | None = TOKEN,
         port: int | None = None,
+        env: dict[str, str] | None = None,
     ) -> None:
         import socket
 
@@ -109,6 +110,8 @@ class ServeProcess:
         self.data_dir = Path(data_dir)
         self.database_url = database_url
         self.token = token
+        self.env = dict(env or {})
+        """PHRILAB_* variables of its own (the test's environment's are not passed on)."""
         self.extra = (
             extra
             if extra is not None
@@ -156,6 +159,7 @@ class ServeProcess:
         env = {k: v for k, v in os.environ.items() if not k.startswith("PHRILAB_")}
         if self.token is not None:
             env["PHRILAB_OPERATOR_TOKEN"] = self.token
+        env.update(self.env)
         self.starts += 1
         self.out_path = self.data_dir.parent / f"serve-{self.port}-{self.starts}.out"
         self.err_path = self.data_dir.parent / f"serve-{self.port}-{self.starts}.err"

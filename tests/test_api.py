@@ -39,8 +39,9 @@ def app_client(engine: Any, db_url: str, tmp_path: Path) -> Iterator[Any]:
         database_url=db_url,
         operator_token=TOKEN,
         max_body_bytes=BODY_LIMIT,
+        station="unit",
     )
-    options = ServerOptions(controller=False, station="unit", flush_s=0.05, poll_s=0.005)
+    options = ServerOptions(controller=False, flush_s=0.05, poll_s=0.005)
     app = create_app(settings, options)
     with TestClient(app, raise_server_exceptions=False) as client:
         client.headers.update(AUTH)
@@ -531,6 +532,7 @@ def test_controller_commands_without_a_controller_are_503(app_client: Any) -> No
         assert "without a controller" in response.json()["detail"]
     state = app_client.get("/api/controller").json()
     assert state["supervisor"]["state"] == "disabled" and state["reachable"] is False
+    assert state["config"] is None  # no controller: no configuration it runs with
     assert app_client.post("/api/controller/restart").status_code == 409
 
 

@@ -120,10 +120,15 @@ def test_the_controller_wants_1khz_and_real_forces_for_a_franka(tmp_path: Path) 
 def test_settings_accept_a_franka_robot() -> None:
     from server.settings import get_settings
 
-    assert get_settings(robot="franka://172.16.0.2?axis=-z").robot == "franka://172.16.0.2?axis=-z"
-    assert get_settings(robot="franka://172.16.0.2").robot_endpoint is None
+    franka = {"rate_hz": 1000, "sensors": "netft://10.0.0.11,10.0.0.12"}
+    url = "franka://172.16.0.2?axis=-z"
+    assert get_settings(robot=url, **franka).robot == url
+    assert get_settings(robot="franka://172.16.0.2", **franka).robot_endpoint is None
     with pytest.raises(InputError, match="robot"):
-        get_settings(robot="franka://172.16.0.2?axis=q")
+        get_settings(robot="franka://172.16.0.2?axis=q", **franka)
+    # What the controller would refuse, the station refuses before starting it.
+    with pytest.raises(InputError, match="rate_hz: the Franka robot runs at 1000 Hz"):
+        get_settings(robot="franka://172.16.0.2", sensors=franka["sensors"])
 
 
 LIMITS = (0.5, 5.0, 2000.0)  # the driver's defaults: m/s, m/s^2, m/s^3

@@ -58,8 +58,10 @@ def station(engine: Engine, db_url: str, study: Path, tmp_path: Path) -> Iterato
     from server.station import ServerOptions
 
     result = import_study(engine, study)
-    settings = get_settings(data_dir=tmp_path / "data", database_url=db_url, operator_token=TOKEN)
-    app = create_app(settings, ServerOptions(controller=False, station="unit"))
+    settings = get_settings(
+        data_dir=tmp_path / "data", database_url=db_url, operator_token=TOKEN, station="unit"
+    )
+    app = create_app(settings, ServerOptions(controller=False))
     with TestClient(app, raise_server_exceptions=False) as client:
         client.headers.update({"Authorization": f"Bearer {TOKEN}"})
         yield Station(client, engine, list(result.trial_ids))

@@ -53,8 +53,10 @@ def client(engine: Any, db_url: str, tmp_path: Path) -> Iterator[Any]:
     from server.settings import get_settings
     from server.station import ServerOptions
 
-    settings = get_settings(data_dir=tmp_path / "data", database_url=db_url, operator_token=TOKEN)
-    app = create_app(settings, ServerOptions(controller=False, station="unit"))
+    settings = get_settings(
+        data_dir=tmp_path / "data", database_url=db_url, operator_token=TOKEN, station="unit"
+    )
+    app = create_app(settings, ServerOptions(controller=False))
     with TestClient(app, raise_server_exceptions=False) as c:
         yield c
 

@@ -5,41 +5,53 @@ cycle under the last command when the loop reads the next state. The simulated p
 watches the prompt (`show`): a new trial starts when a trial is armed, with the next attempt
 drawn from the participant's habits, at a fresh spot of the workpiece.
 
-    driver = SimRobot(SimRobotConfig(material="plywood", participant="fast"))
+    driver = SimRobot(SimRobotConfig(material="cardboard", participant=FAST_PARTICIPANT))
 """
 
 from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field, replace
+from typing import Final
 
 import numpy as np
 
 from controller.drivers.base import RobotDriver, RobotState
 from controller.errors import InputError
 from controller.realtime import demote_current_thread
-from controller.sim.material import load_material
+from controller.sim.material import DEFAULT_MATERIAL, load_material
 from controller.sim.participant import FAST, Participant, draw_participant, draw_trial
 from controller.sim.plant import Plant, PlantConfig, Scene
 from controller.wire import PHASE
 
+POPULATION: Final = "population"
+"""A participant drawn from the simulated population (with the config's seed)."""
+FAST_PARTICIPANT: Final = "fast"
+"""The quick test participant (controller.sim.participant.FAST)."""
+PARTICIPANTS: Final = (POPULATION, FAST_PARTICIPANT)
+"""The simulated participants a station can choose, by name."""
+
 
 @dataclass(frozen=True)
 class SimRobotConfig:
+    """The simulated robot's defaults: controller.config.SimSettings takes them from here."""
+
     rate_hz: float = 500.0
-    material: str = "plywood"
-    rpm: float = 2000.0
-    surface_m: float = 0.20
-    participant: str = "population"  # "population" (drawn with `seed`) or "fast"
-    seed: int = 1
+    material: str = DEFAULT_MATERIAL  # a controller.sim material name or file
+    rpm: float = 2000.0  # spindle speed, rev/min
+    surface_m: float = 0.20  # workpiece surface along X, m
+    participant: str = POPULATION  # one of PARTICIPANTS
+    seed: int = 1  # the population draw
     plant: PlantConfig | None = None
 
     def build_participant(self) -> Participant:
-        if self.participant == "fast":
+        if self.participant == FAST_PARTICIPANT:
             return FAST
-        if self.participant == "population":
+        if self.participant == POPULATION:
             return draw_participant(np.random.default_rng([self.seed, 7]), "sim")
-        raise InputError(f"unknown simulated participant {self.participant!r} (population, fast)")
+        raise InputError(
+            f"unknown simulated participant {self.participant!r} ({', '.join(PARTICIPANTS)})"
+        )
 
 
 @dataclass

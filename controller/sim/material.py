@@ -18,11 +18,13 @@ import math
 import tomllib
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from controller.errors import InputError
 
 REFERENCE_RPM = 2000.0
+DEFAULT_MATERIAL: Final = "plywood"
+"""The workpiece of a station's simulated robot unless it names another (a key of PRESETS)."""
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ import sys
 import time
 from types import FrameType
 
-from controller.drivers.sim import SimRobotConfig
+from controller.drivers.sim import PARTICIPANTS, SimRobotConfig
 from controller.endpoints import parse_host_port
 from controller.errors import InputError
 from controller.realtime import release_realtime, request_realtime
@@ -35,7 +35,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=d.rate_hz, metavar="HZ", help="cycle rate")
     parser.add_argument("--material", default=r.material, metavar="NAME|FILE")
     parser.add_argument("--rpm", type=float, default=r.rpm, help="spindle speed")
-    parser.add_argument("--participant", choices=("fast", "population"), default=r.participant)
+    parser.add_argument("--participant", choices=PARTICIPANTS, default=r.participant)
     parser.add_argument("--seed", type=int, default=r.seed)
     parser.add_argument(
         "--surface",
