@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +46,7 @@ STATION = ControllerConfig(
 def test_a_config_file_round_trips_every_field(tmp_path: Path) -> None:
     path = tmp_path / "station.json"
     save_config(STATION, path)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600  # only its owner reads or changes limits
     raw = json.loads(path.read_text())
     assert raw["limits"]["v_max_mps"] == 0.2 and raw["data_dir"] == "/srv/phrilab"
     assert set(raw) == {f.name for f in dataclasses.fields(ControllerConfig)}

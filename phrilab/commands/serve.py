@@ -19,6 +19,8 @@ import sys
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from controller.drivers.sim import PARTICIPANTS
+
 
 class Flag(NamedTuple):
     """A flag of `phrilab serve` that sets one setting (server.settings, by dotted path)."""
@@ -40,7 +42,7 @@ FLAGS = (
     Flag("--sensors", "sensors", str, "sim or netft://HOST_INT,HOST_H"),
     Flag("--rate", "rate_hz", int, "control-loop rate, Hz: 500 or 1000"),
     Flag("--time-scale", "time_scale", float, "sim robot: run this much faster than real time"),
-    Flag("--sim-participant", "sim.participant", str, "simulated participant: population, fast"),
+    Flag("--sim-participant", "sim.participant", str, f"participant: {', '.join(PARTICIPANTS)}"),
     Flag("--sim-material", "sim.material", str, "workpiece: a material name or file"),
     Flag("--sim-seed", "sim.seed", int, "the population participant's draw"),
     Flag("--sim-surface", "sim.surface_m", float, "workpiece surface along X, m"),
@@ -68,7 +70,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     }
     for f in FLAGS:
         default = setting_default(f.path) if f.path != "station" else "the host name"
-        shown = repr(default) if default == "" else default
+        shown = repr(default) if default == "" else f"{default:g}" if f.type is float else default
         groups[f.path.partition(".")[0] if "." in f.path else ""].add_argument(
             f.flag,
             dest=_dest(f),

@@ -23,6 +23,7 @@ from analysis.study import (
     summarize,
     write_study,
 )
+from controller.drivers.sim import PARTICIPANTS
 from controller.errors import InputError
 
 
@@ -41,7 +42,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, metavar="HZ", help="loop rate: 500 or 1000")
     parser.add_argument("--surface", type=float, metavar="M", help="workpiece distance, m")
     parser.add_argument(
-        "--profile", choices=("population", "fast"), help="participants: drawn, or the fast one"
+        "--profile", choices=PARTICIPANTS, help="participants: drawn, or the fast one"
     )
     parser.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per CPU)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
