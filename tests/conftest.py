@@ -5,6 +5,7 @@ file starts once per test session (see tests/pg.py).
   (skipped only when the PostgreSQL binaries are missing; `make test` installs them).
 - `db_url`: an empty database, once per backend (`sqlite`, `postgres` marked `postgres`).
 - `engine`, `dbsession`: that database migrated to head, an engine and a session on it.
+- `clean_environment`: no PHRILAB_* variables, an empty working directory (settings tests).
 """
 
 from __future__ import annotations
@@ -19,6 +20,19 @@ if TYPE_CHECKING:  # imported in the fixtures: tests that need no database do no
     from pg import PostgresServer
     from sqlalchemy import Engine
     from sqlalchemy.orm import Session
+
+
+@pytest.fixture
+def clean_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """No PHRILAB_* variables and an empty working directory (no stray .env): the settings
+    are the defaults and what the test sets."""
+    import os
+
+    for key in list(os.environ):
+        if key.startswith("PHRILAB_"):
+            monkeypatch.delenv(key)
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,5 @@
-"""Shared helpers for tests that run real processes: waiting, and a controller subprocess."""
+"""Shared helpers for tests that run real processes: waiting, a controller subprocess, a
+session started on a running `phrilab serve`."""
 
 from __future__ import annotations
 
@@ -67,3 +68,23 @@ def controller_process(data_dir: Path, *extra: str) -> Iterator[subprocess.Popen
         if proc.poll() is None:  # still running: stop it here, and it must stop cleanly
             code = stop_process(proc, signal.SIGTERM, timeout_s=15)
             assert code in (0, -signal.SIGTERM), log_path.read_text()
+
+
+def start_session(client: Any, conditions: list[str], repetitions: int = 1) -> dict[str, Any]:
+    """Participant P01, a protocol of `conditions`, its session started: the session."""
+    made = client.post(
+        "/api/participants", json={"code": "P01", "age": 29, "consented_at": "2025-05-01T08:00:00Z"}
+    )
+    assert made.status_code == 201, made.text
+    prot = client.post(
+        "/api/protocols",
+        json={"name": "e2e", "conditions": conditions, "repetitions": repetitions, "seed": 11},
+    )
+    assert prot.status_code == 201, prot.text
+    session = client.post(
+        "/api/sessions", json={"participant_code": "P01", "protocol_id": prot.json()["id"]}
+    )
+    assert session.status_code == 201, session.text
+    started = client.post(f"/api/sessions/{session.json()['id']}/start")
+    assert started.status_code == 200, started.text
+    return started.json()  # type: ignore[no-any-return]

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from processes import start_session
 from sqlalchemy.orm import Session
 
 from controller.trialfile import read_trial
@@ -51,25 +52,6 @@ def wait_phase(client: Any, phases: tuple[str, ...], timeout_s: float = 30.0) ->
         if time.monotonic() > deadline:
             raise AssertionError(f"the controller stayed in {live['phase']}")
         time.sleep(0.01)
-
-
-def start_session(client: Any, conditions: list[str], repetitions: int = 1) -> dict[str, Any]:
-    made = client.post(
-        "/api/participants", json={"code": "P01", "age": 29, "consented_at": "2025-05-01T08:00:00Z"}
-    )
-    assert made.status_code == 201, made.text
-    prot = client.post(
-        "/api/protocols",
-        json={"name": "e2e", "conditions": conditions, "repetitions": repetitions, "seed": 11},
-    )
-    assert prot.status_code == 201, prot.text
-    session = client.post(
-        "/api/sessions", json={"participant_code": "P01", "protocol_id": prot.json()["id"]}
-    )
-    assert session.status_code == 201, session.text
-    started = client.post(f"/api/sessions/{session.json()['id']}/start")
-    assert started.status_code == 200, started.text
-    return started.json()  # type: ignore[no-any-return]
 
 
 def logged_records(data_dir: Any, trial_id: int, timeout_s: float = 5.0) -> np.ndarray:

@@ -29,16 +29,7 @@ from server.settings import (
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "server.md"
 
 
-@pytest.fixture(autouse=True)
-def clean_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
-    """No PHRILAB_* variables and an empty working directory (no stray .env)."""
-    import os
-
-    for key in list(os.environ):
-        if key.startswith("PHRILAB_"):
-            monkeypatch.delenv(key)
-    monkeypatch.chdir(tmp_path)
-    return tmp_path
+pytestmark = pytest.mark.usefixtures("clean_environment")
 
 
 def test_defaults(clean_environment: Path) -> None:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from processes import start_session
 
 from controller.config import load_config
 from controller.sim.plant import RobotModel
@@ -25,15 +26,7 @@ from phrilab.commands import controller as controller_command
 from server.settings import controller_config, get_settings
 from server.supervisor import ControllerLaunch
 
-
-@pytest.fixture(autouse=True)
-def clean_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    import os
-
-    for key in list(os.environ):
-        if key.startswith("PHRILAB_"):
-            monkeypatch.delenv(key)
-    monkeypatch.chdir(tmp_path)
+pytestmark = pytest.mark.usefixtures("clean_environment")
 
 
 def test_the_controller_gets_the_station_config_as_a_file(tmp_path: Path) -> None:
@@ -70,25 +63,6 @@ V_MAX_MPS = 0.04
 X_MAX_M = 0.12  # short of the simulated workpiece (0.20 m): the drill never reaches it
 
 
-def _start_trial(client: Any) -> int:
-    made = client.post(
-        "/api/participants", json={"code": "P01", "consented_at": "2025-05-01T08:00:00Z"}
-    )
-    assert made.status_code == 201, made.text
-    prot = client.post("/api/protocols", json={"name": "limits", "conditions": ["C1"], "seed": 1})
-    assert prot.status_code == 201, prot.text
-    session = client.post(
-        "/api/sessions", json={"participant_code": "P01", "protocol_id": prot.json()["id"]}
-    )
-    assert session.status_code == 201, session.text
-    started = client.post(f"/api/sessions/{session.json()['id']}/start")
-    assert started.status_code == 200, started.text
-    trial_id = int(started.json()["trials"][0]["id"])
-    armed = client.post(f"/api/trials/{trial_id}/arm")
-    assert armed.status_code == 200, armed.text
-    return trial_id
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_a_stations_limits_reach_the_controllers_loop(
@@ -108,7 +82,9 @@ def test_a_stations_limits_reach_the_controllers_loop(
     assert stat.S_IMODE(config_file.stat().st_mode) == 0o600
     assert load_config(config_file).limits.v_max_mps == V_MAX_MPS
 
-    trial_id = _start_trial(client)
+    trial_id = int(start_session(client, ["C1"])["trials"][0]["id"])
+    armed = client.post(f"/api/trials/{trial_id}/arm")
+    assert armed.status_code == 200, armed.text
     deadline = time.monotonic() + 60
     while True:  # the participant drives the drill toward the workpiece: to the wall
         live = client.get("/api/controller").json()["live"]
