@@ -14,7 +14,7 @@ from analysis.stability import ContactLoop
 from controller.conditions import parse_condition
 from controller.loop import LoopConfig
 from controller.sim.material import Material
-from controller.sim.participant import FAST, Participant, draw_trial
+from controller.sim.participant import FAST, Participant, draw_trial, pushing_arm
 from controller.sim.plant import DrillModel, PlantConfig, RobotModel, Scene, SensorModel
 from controller.sim.runner import run_trials
 from controller.sources import OracleSource
@@ -32,16 +32,18 @@ def plant_contact_loop(
     """The linear Contact loop of the simulated plant, for analysis.stability.
 
     G(s): the robot's lag and delay, plus half a cycle for the loop's zero-order hold.
-    Z_h: the arm, with the drill body's mass (the interaction sensor sees it accelerate).
+    Z_h: the pushing arm (co-contraction at the participant's thrust on this material), with
+    the drill body's mass (the interaction sensor sees it accelerate).
     Z_env: the material's contact damping and stiffness.
     """
     rob = robot or RobotModel()
+    m_h, b_h, k_h = pushing_arm(participant, participant.push_n * material.push_factor)
     return ContactLoop(
         m_kg=m,
         alpha=alpha,
         robot_bandwidth_rad_s=rob.bandwidth_rad_s,
         robot_delay_s=rob.delay_s + 0.5 / rate_hz,
-        human=(participant.m_h_kg + rob.drill_kg, participant.b_h_nspm, participant.k_h_npm),
+        human=(m_h + rob.drill_kg, b_h, k_h),
         env=(material.b_e_nspm, material.k_e_npm),
     )
 
@@ -78,7 +80,13 @@ def contact_growth(
     intent = draw_trial(person, np.random.default_rng(3))
     plant = PlantConfig(
         rate_hz=rate_hz,
-        sensors=SensorModel(noise_n=0.0, bias_sd_n=0.0, quantum_n=1e-9, handle_vibration=0.0),
+        sensors=SensorModel(
+            noise_n=0.0,
+            tare_residue_sd_n=0.0,
+            drift_sd_nps=0.0,
+            quantum_n=1e-9,
+            handle_vibration=0.0,
+        ),
         drill=DrillModel(0.0, 0.0),
     )
     controller = "foac" if alpha < 1.0 else "ioac"

@@ -24,7 +24,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,11 +36,100 @@ from controller.conditions import Condition, resolve
 from controller.errors import InputError
 from controller.loop import LoopConfig
 from controller.sim.material import Material, load_material
-from controller.sim.participant import FAST, Participant, draw_participant, draw_trial
+from controller.sim.participant import (
+    FAST,
+    FF_LEARNING_RATE,
+    Participant,
+    check_population,
+    draw_participant,
+    draw_trial,
+    expected_damping,
+)
 from controller.sim.plant import PlantConfig, Scene
 from controller.sim.runner import TrialRun, run_trials
 from controller.sources import OracleSource, RulesSource, SubtaskSource
+from controller.subtask import DRIVING
 from controller.trialfile import SUFFIX, write_trial
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """The simulated world's settable parameters (docs/simulation.md, "World parameters";
+    `phrilab simulate --world KEY=VALUE,...`). Scales multiply the plant's defaults."""
+
+    motor_whole_trial: bool = True  # the drill runs from arm to end (else from Driving on)
+    sensor_noise_scale: float = 1.0  # x both F/T sensors' white noise
+    bias_drift_scale: float = 1.0  # x both sensors' bias drift rate during a trial
+    tare_residue_scale: float = 1.0  # x the bias left after the tare
+    robot_bandwidth_scale: float = 1.0  # x the robot velocity loop's bandwidth a
+    ff_learning_rate: float = FF_LEARNING_RATE  # expected damping: share of the gap per trial
+    register_surface: bool = True  # the controller is given the surface position at arm
+    register_stiffness: bool = True  # ... and the workpiece's contact stiffness
+    stiffness_registration_sd: float = 0.1  # lognormal sigma of the registered k_e's error
+
+    def validate(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool):
+                continue
+            if not (np.isfinite(value) and value >= 0):
+                raise InputError(f"world {f.name} must be a number >= 0, got {value!r}")
+        for name in ("sensor_noise_scale", "robot_bandwidth_scale"):
+            if getattr(self, name) <= 0:
+                raise InputError(f"world {name} must be > 0")
+        if self.ff_learning_rate > 1:
+            raise InputError(f"world ff_learning_rate must be 0-1, got {self.ff_learning_rate}")
+
+    def plant_config(self, rate_hz: float) -> PlantConfig:
+        base = PlantConfig(rate_hz=rate_hz)
+        rob, sen, drill = base.robot, base.sensors, base.drill
+        return replace(
+            base,
+            robot=replace(rob, bandwidth_rad_s=rob.bandwidth_rad_s * self.robot_bandwidth_scale),
+            sensors=replace(
+                sen,
+                noise_n=sen.noise_n * self.sensor_noise_scale,
+                drift_sd_nps=sen.drift_sd_nps * self.bias_drift_scale,
+                tare_residue_sd_n=sen.tare_residue_sd_n * self.tare_residue_scale,
+            ),
+            drill=replace(drill, motor_whole_trial=self.motor_whole_trial),
+        )
+
+
+def parse_world(text: str) -> WorldSpec:
+    """'KEY=VALUE,KEY=VALUE' (WorldSpec fields; booleans as true/false/1/0) -> WorldSpec."""
+    known = {f.name: f for f in fields(WorldSpec)}
+    changes: dict[str, Any] = {}
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        key, sep, raw = part.partition("=")
+        key = key.strip()
+        if not sep or key not in known:
+            raise InputError(
+                f"--world: expected KEY=VALUE with KEY one of {', '.join(known)} (got {part!r})"
+            )
+        raw = raw.strip().lower()
+        if isinstance(getattr(WorldSpec(), key), bool):
+            if raw not in ("true", "false", "1", "0", "on", "off"):
+                raise InputError(f"--world: {key} must be true or false (got {raw!r})")
+            changes[key] = raw in ("true", "1", "on")
+        else:
+            try:
+                changes[key] = float(raw)
+            except ValueError:
+                raise InputError(f"--world: {key} must be a number (got {raw!r})") from None
+    world = WorldSpec(**changes)
+    world.validate()
+    return world
+
+
+def driving_damping(cond: Condition) -> float:
+    """The damping (N s/m) a person feels while driving under this condition: the Driving
+    value of a subtask schedule, the mean of a distance schedule's two ends."""
+    if cond.schedule == "distance":
+        return float(np.mean(cond.b))
+    return float(cond.b[DRIVING] if cond.schedule == "subtask" else cond.b[0])
 
 
 @dataclass(frozen=True)
@@ -59,7 +148,8 @@ class StudySpec:
     labels: str = "oracle"  # oracle, rules, or a model file
     rate_hz: float = 500.0
     profile: str = "population"  # or "fast": every participant is the quick test profile
-    expected_damping_nspm: tuple[float, float] = (120.0, 280.0)  # what participants expect
+    expected_damping_nspm: tuple[float, float] = (120.0, 280.0)  # expected before trial 1
+    world: WorldSpec = field(default_factory=WorldSpec)
 
     def validate(self) -> None:
         if self.participants < 1:
@@ -74,7 +164,9 @@ class StudySpec:
             raise InputError(f"surface distance must be 0.05-0.4 m, got {self.surface_m}")
         if self.profile not in ("population", "fast"):
             raise InputError(f"unknown participant profile {self.profile!r} (population, fast)")
+        check_population(self.population)
         check_rate(self.rate_hz)
+        self.world.validate()
 
 
 PRESETS: dict[str, StudySpec] = {
@@ -131,6 +223,8 @@ class PlannedTrial:
     condition: str
     rep: int  # repetition of this condition, 1-based
     seed: int
+    expected_damping_nspm: float = 0.0  # what the person expects of the robot in this trial
+    registered_stiffness_npm: float = float("nan")  # k_e given to the controller (NaN: none)
 
     @property
     def file_name(self) -> str:
@@ -159,19 +253,35 @@ def plan_study(spec: StudySpec, extra_conditions: dict[str, Condition] | None = 
             people.append(replace(FAST, code=code))
         else:
             rng = np.random.default_rng(_seed("participant", spec.population, spec.seed, i))
-            people.append(draw_participant(rng, code, spec.expected_damping_nspm))
+            people.append(draw_participant(rng, code, spec.expected_damping_nspm, spec.population))
     slots = [c for c in spec.conditions for _ in range(spec.reps)]
     perm = np.random.default_rng(_seed("order", spec.seed)).permutation(len(slots))
     order = [slots[i] for i in perm]
+    world = spec.world
+    # What each person expects of the robot adapts over their trials, in their order, to the
+    # Driving damping the conditions gave them (deterministic: no trial waits for another).
+    felt = [driving_damping(conds[c]) for c in order]
     trials = []
     tid = 0
     for pi, person in enumerate(people):
         seen: dict[str, int] = {}
+        expect = expected_damping(person.ff_nspm, felt, world.ff_learning_rate)
         for slot, cond in enumerate(order, start=1):
             seen[cond] = seen.get(cond, 0) + 1
             tid += 1
             seed = _seed("trial", spec.population, spec.seed, pi, slot)
-            trials.append(PlannedTrial(tid, person.code, pi, slot, cond, seen[cond], seed))
+            k_reg = float("nan")
+            if world.register_stiffness:
+                reg = np.random.default_rng(
+                    _seed("registration", spec.population, spec.seed, pi, slot)
+                )
+                error = world.stiffness_registration_sd * reg.standard_normal()
+                k_reg = float(material.k_e_npm * np.exp(error))
+            trials.append(
+                PlannedTrial(
+                    tid, person.code, pi, slot, cond, seen[cond], seed, expect[slot - 1], k_reg
+                )
+            )
     return StudyPlan(spec, people, order, trials, material, conds)
 
 
@@ -203,7 +313,7 @@ def _scenes(plan: StudyPlan, trials: Sequence[PlannedTrial]) -> list[Scene]:
     for t in trials:
         person = plan.participants[t.participant_index]
         rng = np.random.default_rng(t.seed)
-        intent = draw_trial(person, rng)
+        intent = replace(draw_trial(person, rng), ff_nspm=t.expected_damping_nspm)
         out.append(
             Scene(
                 participant=person,
@@ -212,6 +322,8 @@ def _scenes(plan: StudyPlan, trials: Sequence[PlannedTrial]) -> list[Scene]:
                 rpm=spec.rpm,
                 surface_m=spec.surface_m,
                 seed=int(rng.integers(1 << 62)),
+                surface_registered=spec.world.register_surface,
+                stiffness_npm=t.registered_stiffness_npm,
             )
         )
     return out
@@ -232,7 +344,7 @@ def simulate_planned(
         conds,
         lambda b, r: make_source(spec.labels, b, r),
         loop_config,
-        PlantConfig(rate_hz=spec.rate_hz),
+        spec.world.plant_config(spec.rate_hz),
         trial_ids=[t.trial_id for t in trials],
         progress=progress,
     )
@@ -347,16 +459,25 @@ def summarize(result: StudyResult) -> dict[str, Any]:
             skipped += 1
         else:
             by_cond[t.condition].append(m)
+    deepest: dict[str, float] = {c: 0.0 for c in by_cond}
+    for t, run in zip(result.plan.trials, result.runs, strict=True):
+        deepest[t.condition] = max(deepest[t.condition], run.hole_depth_m)
     conditions: dict[str, Any] = {}
     for name, rows in by_cond.items():
         conditions[name] = {k: _mean([r[k] for r in rows]) for k in SUMMARY_KEYS}
         conditions[name]["n"] = len(rows)
+        # The deepest hole of the condition's trials, every trial counted (mm).
+        conditions[name]["max_depth_mm"] = round(deepest[name] * 1e3, 4)
     return {
         "trials": len(result.runs),
         "conditions": conditions,
         "completed": sum(r.outcome == "done" for r in result.runs),
         "without_metrics": skipped,
     }
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
 
 
 def trial_metadata(plan: StudyPlan, t: PlannedTrial, run: TrialRun) -> dict[str, Any]:
@@ -374,6 +495,10 @@ def trial_metadata(plan: StudyPlan, t: PlannedTrial, run: TrialRun) -> dict[str,
         "material": plan.material.to_dict(),
         "rpm": spec.rpm,
         "surface_m": spec.surface_m,
+        "surface_registered": spec.world.register_surface,
+        "registered_stiffness_npm": _finite_or_none(t.registered_stiffness_npm),
+        "expected_damping_nspm": t.expected_damping_nspm,
+        "world": asdict(spec.world),
         "seed": t.seed,
         "labels": spec.labels,
         "rate_hz": spec.rate_hz,
@@ -400,6 +525,7 @@ def write_study(result: StudyResult, out: str | Path) -> Path:
                 "reason": run.reason,
                 "onsets_s": onsets,
                 "hole_depth_m": run.hole_depth_m,
+                "hole_at_target_m": _finite_or_none(run.extra.get("hole_at_target_m", np.nan)),
                 "metrics": m,
             }
             write_trial(tmp / "trials" / t.file_name, run.records, meta, plan.spec.rate_hz, trailer)
@@ -407,9 +533,14 @@ def write_study(result: StudyResult, out: str | Path) -> Path:
                 {
                     "file": f"trials/{t.file_name}",
                     **asdict(t),
+                    "registered_stiffness_npm": _finite_or_none(t.registered_stiffness_npm),
                     "outcome": run.outcome,
                     "records": len(run.records),
                     "onsets_s": onsets,
+                    "max_depth_mm": round(run.hole_depth_m * 1e3, 4),
+                    "hole_at_target_mm": _finite_or_none(
+                        round(run.extra.get("hole_at_target_m", np.nan) * 1e3, 4)
+                    ),
                     "metrics": m,
                 }
             )

@@ -1,6 +1,7 @@
 """One control cycle, the same code for a real trial (B = 1) and a batched simulated study:
 
-    observation -> subtask source -> processor -> adaptation -> admittance -> safety -> lifecycle
+    observation -> subtask source -> processor -> adaptation -> admittance
+                -> depth (controller.depth) -> safety -> lifecycle
 
 `ControlLoop.step` takes this cycle's measurements and returns the velocity command per row;
 everything it decided along the way stays readable on the object (probs, raw, label, m, b,
@@ -116,8 +117,11 @@ class ControlLoop:
         target_m: np.ndarray | None = None,
         conditions: Sequence[Condition] | None = None,
         homed: bool = False,
+        stiffness_npm: np.ndarray | None = None,
     ) -> None:
-        """Arm trials in these rows: fresh processor, source, controller and observer state."""
+        """Arm trials in these rows: fresh processor, source, controller and observer state.
+        surface_m: registered surface (NaN: found by contact); stiffness_npm: the workpiece's
+        registered contact stiffness, N/m (None/NaN: unregistered)."""
         rows = np.atleast_1d(rows)
         if conditions is not None:
             for r, cond in zip(rows, conditions, strict=True):
@@ -129,7 +133,7 @@ class ControlLoop:
         self.admittance.reset(rows)
         self.safety.reset_energy(rows)
         self.adaptation.start_trial(rows, x_m, surface_m)
-        self.lifecycle.arm(rows, surface_m, target_m, homed=homed)
+        self.lifecycle.arm(rows, surface_m, target_m, homed=homed, stiffness_npm=stiffness_npm)
 
     def warm(self) -> None:
         """Cache warming before the next cycle (controller.timer): the source's dry run.
@@ -189,7 +193,11 @@ class ControlLoop:
             f_adm = f
         v_adm = self.admittance.step(f_adm, m, b, alpha)
         self.v_adm = xp.where(active, v_adm, self.lifecycle.homing_command(obs.x_m))
-        v_ref = self.safety.step(self.v_adm, obs.x_m, obs.v_mps, obs.f_int_n, obs.f_h_n)
+        # Depth from the sensors (never from the label), so the safety layer can hold the limit.
+        self.lifecycle.measure(obs.x_m, obs.v_mps, obs.f_int_n, obs.f_h_n)
+        v_ref = self.safety.step(
+            self.v_adm, obs.x_m, obs.v_mps, obs.f_int_n, obs.f_h_n, self.lifecycle.excess_m
+        )
         self.admittance.set_last(xp.where(active, v_ref, 0.0))
         if any_fallback:
             self.safety.flags = xp.where(fallback, self.safety.flags | _FALLBACK, self.flags)

@@ -4,9 +4,13 @@ Per cycle and row, in this order:
 1. non-finite input (x, v, F_int, F_h or the admittance output) -> latched safe stop;
 2. |F_int| or |F_h| above the force limit -> latched safe stop;
 3. latched e-stop or fault -> v_ref = 0 in this very cycle (no ramp);
-4. otherwise clamp |v_ref| <= v_max, limit the change to a_max T per cycle, and block motion
-   further out of the workspace [x_min, x_max] (motion back in stays free).
-Latched stops end only with `reset` (an explicit operator command).
+4. otherwise clamp |v_ref| <= v_max; at the depth limit (the trial's target + margin, from
+   the depth estimate of controller.depth) block motion toward the workpiece, and beyond it
+   back the tool out in proportion to the excess (a virtual wall: the bit still pressing on
+   the hole's floor would go on cutting); limit the change to a_max T per cycle, and block
+   motion further out of the workspace [x_min, x_max] (motion back in stays free).
+Latched stops end only with `reset` (an explicit operator command); the depth limit is not
+latched: it holds while the depth is at or past the limit.
 
 A passivity observer (Hannaford & Ryu) integrates the energy that enters the robot through
 the interaction port, E = sum F_int v T; a negative E beyond a small tolerance means the
@@ -28,6 +32,7 @@ _VELOCITY = int(SafetyFlag.VELOCITY_LIMIT)
 _ACCELERATION = int(SafetyFlag.ACCELERATION_LIMIT)
 _WORKSPACE = int(SafetyFlag.WORKSPACE)
 _PASSIVITY = int(SafetyFlag.PASSIVITY)
+_DEPTH = int(SafetyFlag.DEPTH_LIMIT)
 
 
 @dataclass(frozen=True)
@@ -40,13 +45,15 @@ class SafetyLimits:
     x_min_m: float = -0.05
     x_max_m: float = 0.45
     passivity_tolerance_j: float = 0.05
+    depth_wall_per_s: float = 100.0  # beyond the depth limit: back out at this x the excess
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if not np.isfinite(value):
                 raise InputError(f"safety limit {f.name} must be finite, got {value!r}")
-        for name in ("v_max_mps", "a_max_mps2", "f_max_n", "passivity_tolerance_j"):
+        names = ("v_max_mps", "a_max_mps2", "f_max_n", "passivity_tolerance_j", "depth_wall_per_s")
+        for name in names:
             if getattr(self, name) <= 0:
                 raise InputError(f"safety limit {name} must be > 0, got {getattr(self, name)!r}")
         if self.x_min_m >= self.x_max_m:
@@ -104,8 +111,17 @@ class Safety:
         for r in self._rows(rows):
             self.energy_j = self.xp.put(self.energy_j, r, 0.0)
 
-    def step(self, v_adm: Value, x: Value, v: Value, f_int: Value, f_h: Value) -> Value:
-        """The command to send, (B,) m/s, given the admittance output and this cycle's state."""
+    def step(
+        self,
+        v_adm: Value,
+        x: Value,
+        v: Value,
+        f_int: Value,
+        f_h: Value,
+        depth_excess_m: Value = -np.inf,
+    ) -> Value:
+        """The command to send, (B,) m/s, given the admittance output and this cycle's state;
+        depth_excess_m: depth - depth limit (m, >= 0 at or past the limit)."""
         xp, lim = self.xp, self.limits
         finite = xp.isfinite(v_adm) & xp.isfinite(x) & xp.isfinite(v)
         finite = finite & xp.isfinite(f_int) & xp.isfinite(f_h)
@@ -117,6 +133,10 @@ class Safety:
         vmax = lim.v_max_mps
         clamped = xp.abs(cmd) > vmax
         cmd = xp.minimum(xp.maximum(cmd, -vmax), vmax)
+        deep = depth_excess_m >= 0.0
+        if xp.any(deep):
+            wall = xp.maximum(-lim.depth_wall_per_s * depth_excess_m, -vmax)
+            cmd = xp.where(deep, xp.minimum(cmd, wall), cmd)
         dv = lim.a_max_mps2 * self.dt
         lo, hi = self.v_ref - dv, self.v_ref + dv
         limited = (cmd < lo) | (cmd > hi)
@@ -133,6 +153,7 @@ class Safety:
             | clamped * _VELOCITY
             | limited * _ACCELERATION
             | out * _WORKSPACE
+            | deep * _DEPTH
             | (self.energy_j < -lim.passivity_tolerance_j) * _PASSIVITY
         )
         return self.v_ref

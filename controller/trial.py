@@ -3,10 +3,14 @@
     none -> homing -> armed (START) -> driving -> contact (depth progress)
          -> target (RETRACT) -> retracted -> done,   with aborted and faulted exits.
 
-Driving and Contact follow the processed label. Depth is measured from the calibrated surface
-position when known, else from where Contact was detected. The trial ends when the bit is
-back out of the material by a margin after reaching the target (then a short rest), on
-command, or on a timeout (aborted, reason "timeout").
+Driving and Contact follow the processed label. Depth comes from physics, never from the
+label (controller.depth): from the registered surface position when given at arm, else from
+where the tool-side contact force first showed the bit touching, less the workpiece's
+elastic compression when its contact stiffness is registered. RETRACT (target) shows when
+the depth reaches the target in Contact, or, whatever the label, when it reaches the depth
+limit (target + `depth_margin_m`; the safety layer then blocks motion further in). The
+trial ends when the bit is back out of the material by a margin after reaching the target
+(then a short rest), on command, or on a timeout (aborted, reason "timeout").
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from controller.depth import DepthEstimator
 from controller.errors import InputError
 from controller.subtask import CONTACT, DRIVING
 from controller.wire import PHASE as P
@@ -31,6 +36,10 @@ class TrialSettings:
     home_x_m: float = 0.0
     home_tolerance_m: float = 0.002
     home_speed_mps: float = 0.05
+    depth_margin_m: float = 0.001  # depth limit = target + this: a safety limit in the loop
+    contact_force_n: float = 3.0  # tool-side contact force that finds the surface
+    drill_kg: float = 1.0  # mass between the two force sensors (station)
+    contact_filter_hz: float = 10.0  # low-pass of the contact force estimate
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -67,10 +76,15 @@ class TrialLifecycle:
         self.settings = settings or TrialSettings()
         self.dt = 1.0 / rate_hz
         self.phase: Value = xp.full(batch, P.NONE, np.int8)
-        self.target_m: Value = xp.full(batch, self.settings.target_depth_m)
-        self.surface_m: Value = xp.full(batch, np.nan)  # calibrated surface, NaN = detect
-        self.ref_m: Value = xp.full(batch, np.nan)  # depth reference in use
+        s = self.settings
+        self.target_m: Value = xp.full(batch, s.target_depth_m)
+        self.limit_m: Value = xp.full(batch, s.target_depth_m + s.depth_margin_m)
+        self.surface_m: Value = xp.full(batch, np.nan)  # registered surface, NaN = detect
+        self.estimator = DepthEstimator(
+            batch, rate_hz, s.contact_force_n, s.drill_kg, s.contact_filter_hz, xp
+        )
         self.depth_m: Value = xp.full(batch, 0.0)
+        self.excess_m: Value = xp.full(batch, -np.inf)  # depth - limit while live
         self.max_depth_m: Value = xp.full(batch, 0.0)
         self.elapsed_s: Value = xp.full(batch, 0.0)  # since START
         self._rest_s: Value = xp.full(batch, 0.0)
@@ -82,12 +96,12 @@ class TrialLifecycle:
         """Per-phase masks, recomputed whenever a phase changes."""
         xp, ph = self.xp, self.phase
         self._live = (ph >= P.ARMED) & (ph <= P.RETRACTED)
-        self._in_material = (ph >= P.CONTACT) & (ph <= P.TARGET)
         self._homing = ph == P.HOMING
         self._any_homing = xp.any(self._homing)
         self._contact = ph == P.CONTACT
         self._target = ph == P.TARGET
         self._resting = ph == P.RETRACTED
+        self._below_target = (ph >= P.ARMED) & (ph < P.TARGET)
         self._need_label = xp.where(
             ph == P.ARMED, DRIVING, xp.where(ph == P.DRIVING, CONTACT, _NO_LABEL)
         )
@@ -104,17 +118,24 @@ class TrialLifecycle:
         surface_m: np.ndarray,
         target_m: np.ndarray | None = None,
         homed: bool = False,
+        stiffness_npm: np.ndarray | None = None,
     ) -> None:
-        """Start trials: homing first (or straight to START when `homed`)."""
+        """Start trials: homing first (or straight to START when `homed`). surface_m: the
+        registered surface (NaN: find it by contact); stiffness_npm: the workpiece's registered
+        contact stiffness, N/m (None or NaN: unregistered, no compression compensation)."""
         rows_ = self._rows(rows)
-        surfaces = np.broadcast_to(np.asarray(surface_m, dtype=float), (len(rows_),))
-        targets = None if target_m is None else np.broadcast_to(target_m, (len(rows_),))
+        n = (len(rows_),)
+        surfaces = np.broadcast_to(np.asarray(surface_m, dtype=float), n)
+        targets = None if target_m is None else np.broadcast_to(target_m, n)
+        stiff = np.broadcast_to(np.nan if stiffness_npm is None else stiffness_npm, n)
+        margin = self.settings.depth_margin_m
         for i, r in enumerate(rows_):
             self._set("phase", r, P.ARMED if homed else P.HOMING)
             self._set("surface_m", r, float(surfaces[i]))
-            self._set("ref_m", r, float(surfaces[i]))
+            self.estimator.arm(r, float(surfaces[i]), float(stiff[i]))
             if targets is not None:
                 self._set("target_m", r, float(targets[i]))
+            self._set("limit_m", r, float(self.xp.get(self.target_m, r)) + margin)
             for name in ("depth_m", "max_depth_m", "elapsed_s", "_rest_s"):
                 self._set(name, r, 0.0)
             self.reason[r] = ""
@@ -134,6 +155,21 @@ class TrialLifecycle:
         """Rows where the participant drives the robot (armed .. retracted)."""
         return self._live
 
+    @property
+    def ref_m(self) -> Value:
+        """The surface position the depth is measured from (NaN until known), m."""
+        return self.estimator.surface_m
+
+    def measure(self, x: Value, v: Value, f_int: Value, f_h: Value) -> Value:
+        """This cycle's depth estimate from the sensors (before the safety layer acts on it);
+        sets `depth_m`, `max_depth_m` and `excess_m` (depth - limit; -inf when not live)."""
+        xp = self.xp
+        depth = self.estimator.update(x, v, f_int, f_h)
+        self.depth_m = xp.where(self._live, depth, 0.0)
+        self.max_depth_m = xp.maximum(self.max_depth_m, self.depth_m)
+        self.excess_m = xp.where(self._live, self.depth_m - self.limit_m, -np.inf)
+        return self.depth_m
+
     def homing_command(self, x: Value) -> Value:
         """Velocity toward home for homing rows (P control, speed-limited), else 0."""
         if not self._any_homing:
@@ -143,16 +179,15 @@ class TrialLifecycle:
         return xp.where(self._homing, v, 0.0)
 
     def step(self, label: Value, x: Value) -> np.ndarray:
-        """Advance phases for this cycle's processed label and position; changed rows."""
+        """Advance phases for this cycle's processed label and position (the depth from this
+        cycle's `measure`); the rows whose phase changed."""
         xp, s = self.xp, self.settings
         self.elapsed_s = self.elapsed_s + self._live * self.dt
         self._rest_s = self._rest_s + self._resting * self.dt
-        # NaN references (not yet known) compare False and give no depth.
-        depth = xp.where(self._in_material, xp.maximum(x - self.ref_m, 0.0), 0.0)
-        self.depth_m = depth
-        self.max_depth_m = xp.maximum(self.max_depth_m, depth)
+        depth = self.depth_m
         due = label >= self._need_label
         due = due | (self._contact & (depth >= self.target_m))
+        due = due | (self._below_target & (self.excess_m >= 0.0))
         due = due | (self._target & (x <= self.ref_m - s.retract_margin_m))
         due = due | (self._resting & (self._rest_s >= s.rest_s))
         due = due | (self._live & (self.elapsed_s > s.timeout_s))
@@ -179,12 +214,11 @@ class TrialLifecycle:
         if ph == P.ARMED and label >= DRIVING:  # Contact passes through Driving
             ph = P.DRIVING
         if ph == P.DRIVING and label == CONTACT:
-            if np.isnan(ref):
-                ref = xr
-                self._set("ref_m", r, ref)
             ph = P.CONTACT
         if ph == P.CONTACT and get(self.depth_m, r) >= get(self.target_m, r):
             ph = P.TARGET
+        if P.ARMED <= ph < P.TARGET and get(self.excess_m, r) >= 0.0:
+            ph = P.TARGET  # the depth limit: RETRACT whatever the label says
         if ph == P.TARGET and xr <= ref - s.retract_margin_m:
             ph = P.RETRACTED
             self._set("_rest_s", r, self.dt)  # this cycle is the first of the rest
@@ -193,7 +227,5 @@ class TrialLifecycle:
         if P.ARMED <= ph < P.DONE and get(self.elapsed_s, r) > s.timeout_s:
             ph = P.ABORTED
             self.reason[r] = "timeout"
-        if ph == P.CONTACT and before != P.CONTACT:
-            self._set("depth_m", r, max(xr - ref, 0.0))
         self._set("phase", r, ph)
         return ph != before

@@ -142,6 +142,7 @@ class SafetyFlag(IntFlag):
     ROBOT_FAULT = 1 << 8  # robot reported a fault or state stopped arriving
     LOG_FAULT = 1 << 9  # the durable trial log could not be written
     PARAMETER_INVALID = 1 << 10  # a scheduled parameter was invalid: last valid kept
+    DEPTH_LIMIT = 1 << 11  # depth at the limit (target + margin): motion further in blocked
 
     @property
     def stops(self) -> bool:

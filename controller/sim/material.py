@@ -61,9 +61,10 @@ class Material:
 
 PRESETS: dict[str, Material] = {
     # 1 cm plywood (training study): stiff, needs a firm push to cut.
-    "plywood": Material("plywood", 12000.0, 10.0, 10.0, 3.2e-5, 1.0, 0.06),
-    # 1 cm cardboard (testing study): softer and lossier, cuts with less thrust.
-    "cardboard": Material("cardboard", 9000.0, 40.0, 3.0, 1.8e-5, 0.6, 0.06),
+    "plywood": Material("plywood", 18000.0, 10.0, 10.0, 5.0e-5, 1.0, 0.06),
+    # 1 cm cardboard (testing study): softer and lossier, cuts with less thrust. Its contact
+    # stiffness puts the IOAC's Contact threshold (m = 50) at the paper's 250-300 N s/m.
+    "cardboard": Material("cardboard", 12500.0, 20.0, 3.0, 3.5e-5, 0.6, 0.06),
 }
 
 

@@ -11,19 +11,23 @@ gives bit-for-bit the same result alone or in a batch.
   quantised position at the loop rate.
 - Drill (mass m_d) between the interaction sensor (robot side) and the handle sensor:
   F_int = F_h - F_env - m_d a + F_vib, with the motor's unbalance F_vib at the spindle
-  frequency (small in air, larger in the material). Sensors add bias, white noise and the
-  quantum of a small 6-axis F/T sensor.
-- Participant: F_h = g [F_ff + m_h (a_des - a) + b_h (v_des - v) + k_h (x_des - x)] + tremor,
-  with grip g rising while the hand closes on the handle; the intended motion (x_des) waits,
-  reaches, approaches with a minimum-jerk profile, may hesitate just short of the surface,
-  presses in, pushes with a personal force, and pulls out after RETRACT. F_ff is the force the
+  frequency (small in air, larger in the material; the motor runs the whole trial unless
+  `DrillModel.motor_whole_trial` is off). Sensors add a tare residue and a slow drift of the
+  bias, white noise and the quantum of a small 6-axis F/T sensor.
+- Participant: F_h = g [F_ff + m_h (a_des - a) + b_h (v_des - v) + k_h (x_des - x)
+  + c (v_des - v(t - d)) + 0.6 c (x_des - x(t - d))] + tremor, with grip g rising while the
+  hand closes on the handle; the voluntary correction c acts on what the person saw d (the
+  visuomotor delay) ago, the arm's own impedance at once. The intended motion (x_des) waits,
+  reaches, may rest on the handle (a small resting force), approaches with a minimum-jerk
+  profile, may hesitate just short of the surface, presses in, pushes with a personal force
+  (the arm stiffened by co-contraction), and pulls out after RETRACT. F_ff is the force the
   person adds to carry the robot along the intended motion (from the damping and inertia
-  they expect of the robot, the same in every condition); while moving, people also track
-  their intended speed voluntarily (extra damping on v_des - v); pushing, only the arm acts.
+  they expect of the robot in this attempt); pushing, only the arm acts.
 - Workpiece: unilateral contact F_env = k_e d + b_e v beyond the cut front, hole deepening at
-  kappa (F_env - f_threshold) (see controller.sim.material).
-- Ground truth: Idle until the hand touches the handle, Driving until the bit touches the
-  surface, Contact afterwards.
+  kappa (F_env - f_threshold) (see controller.sim.material). Depth is the hole's depth.
+- Ground truth (the paper's labelling): Idle until the person's intentional force on the
+  handle first exceeds DRIVE_ONSET_N (a hand resting on the handle, its tremor included, is
+  still Idle), Driving until the bit touches the surface, Contact afterwards.
 """
 
 from __future__ import annotations
@@ -34,17 +38,25 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.sim.material import Material
-from controller.sim.participant import Participant, TrialIntent
+from controller.sim.participant import (
+    DRIVE_ONSET_N,
+    Participant,
+    TrialIntent,
+    pushing_arm,
+)
 from controller.subtask import CONTACT, DRIVING, IDLE
 from controller.wire import PHASE
 
 # Participant activity codes (internal).
-WAIT, REACT, REACH, GRASP, APPROACH, PAUSE, FINAL, CREEP, PUSH, SEEN, RETRACT, HOLD = range(12)
+WAIT, REACT, REACH, GRASP, REST, APPROACH, PAUSE, FINAL, CREEP, PUSH, SEEN, RETRACT, HOLD = range(
+    13
+)
 ACTIVITY_NAMES = (
     "wait",
     "react",
     "reach",
     "grasp",
+    "rest",
     "approach",
     "pause",
     "final",
@@ -62,7 +74,8 @@ _NO_PHASE = 127
 _SCRIPT = {
     REACT: REACH,
     REACH: GRASP,
-    GRASP: APPROACH,
+    GRASP: REST,
+    REST: APPROACH,
     APPROACH: PAUSE,
     PAUSE: FINAL,
     FINAL: CREEP,
@@ -75,6 +88,7 @@ NOISE_CHANNELS = 7  # F_int, F_h sensor noise; grasp; tremor; vibration; motor n
 MOTOR_NOISE_HZ = 2.5  # bandwidth of the force noise of a pushing arm
 CUT_NOISE_HZ = 10.0  # bandwidth of the cutting-force fluctuation (chip load, plies, grain)
 VOLUNTARY_POSITION_GAIN = 0.6  # 1/s: voluntary position tracking = this x velocity tracking
+MAX_VISUOMOTOR_DELAY_S = 0.3  # longest delay the plant's history keeps
 
 
 @dataclass(frozen=True)
@@ -93,7 +107,8 @@ class SensorModel:
 
     noise_n: float = 0.05
     quantum_n: float = 1.0 / 16.0
-    bias_sd_n: float = 0.15  # residual bias after the session's tare
+    tare_residue_sd_n: float = 0.15  # bias left after the tare, per trial and sensor
+    drift_sd_nps: float = 0.01  # bias drift rate during a trial, per trial and sensor
     handle_vibration: float = 0.2  # fraction of the drill's vibration seen at the handle
 
 
@@ -101,6 +116,7 @@ class SensorModel:
 class DrillModel:
     vibration_air_n: float = 0.4
     vibration_cut_n: float = 2.5
+    motor_whole_trial: bool = True  # else the motor starts when the person starts driving
 
 
 @dataclass(frozen=True)
@@ -114,6 +130,8 @@ class Scene:
     surface_m: float
     seed: int
     start_x_m: float = 0.0
+    surface_registered: bool = True  # the controller is given surface_m at arm
+    stiffness_npm: float = float("nan")  # contact stiffness registered for the controller
 
 
 @dataclass(frozen=True)
@@ -169,6 +187,20 @@ class Plant:
         self.m_h = _col([q.m_h_kg for q in p])
         self.b_h = _col([q.b_h_nspm for q in p])
         self.k_h = _col([q.k_h_npm for q in p])
+        arm = [pushing_arm(q, i.push_n * m.push_factor) for q, i, m in zip(p, it, mat, strict=True)]
+        self.b_push = _col([a[1] for a in arm])
+        self.k_push = _col([a[2] for a in arm])
+        self.rest_n = _col([q.rest_n for q in p])
+        # Visuomotor delay: the voluntary correction sees x and v this many cycles late.
+        self._hist_len = int(np.ceil(MAX_VISUOMOTOR_DELAY_S * cfg.rate_hz)) + 1
+        delays = [int(round(q.visuomotor_delay_s * cfg.rate_hz)) for q in p]
+        if any(not 0 <= d < self._hist_len for d in delays):
+            raise ValueError(f"visuomotor delay must be 0-{MAX_VISUOMOTOR_DELAY_S} s")
+        self._delay = np.array(delays, dtype=np.int64)
+        self._x_hist = np.zeros((n, self._hist_len))
+        self._v_hist = np.zeros((n, self._hist_len))
+        self._hist_i = 0
+        self._rows = np.arange(n)
         self.tremor_n = _col([q.tremor_n for q in p])
         self.motor_noise = _col([q.motor_noise for q in p])
         self._k_motor, self._g_motor = _lowpass(MOTOR_NOISE_HZ, cfg.rate_hz)
@@ -193,6 +225,7 @@ class Plant:
         self.react_start = _col([q.react_start_s for q in it])
         self.reach = _col([q.reach_s for q in it])
         self.grasp = _col([q.grasp_s for q in it])
+        self.rest = _col([q.rest_s for q in it])
         self.grasp_noise = _col([q.grasp_noise_n for q in it])
         self.approach = _col([q.approach_s for q in it])
         self.gap = _col([q.gap_m for q in it])
@@ -203,7 +236,7 @@ class Plant:
         self.react_retract = _col([q.react_retract_s for q in it])
         self.retract_m = _col([q.retract_m for q in it])
         self.retract_s = _col([q.retract_s for q in it])
-        self.ff = _col([q.ff_nspm for q in p])
+        self.ff = _col([q.ff_nspm for q in it])
         self.ff_kg = _col([q.ff_kg for q in p])
         self.track = _col([q.track_nspm for q in p])
         # Randomness: one generator per row, drawn in blocks of one second.
@@ -211,9 +244,14 @@ class Plant:
         self._block = int(round(cfg.rate_hz))
         self._noise = np.zeros((n, self._block, NOISE_CHANNELS))
         self._k = self._block  # next sample within the block (refill at once)
-        bias = np.array([g.standard_normal(2) for g in self._rngs]) * cfg.sensors.bias_sd_n
+        sen = cfg.sensors
+        bias = np.array([g.standard_normal(2) for g in self._rngs]) * sen.tare_residue_sd_n
         self.bias_int, self.bias_h = bias[:, 0].copy(), bias[:, 1].copy()
         self._vib_phase = _col([g.uniform(0, 2 * np.pi) for g in self._rngs])
+        drift = np.array([g.standard_normal(2) for g in self._rngs]) * sen.drift_sd_nps
+        self._drift_int = drift[:, 0] * self.dt_loop  # per cycle, N
+        self._drift_h = drift[:, 1] * self.dt_loop
+        self._motor_on = np.full(n, cfg.drill.motor_whole_trial)
         # State.
         self.t_s = 0.0
         self.x = _col([s.start_x_m for s in sc])
@@ -234,9 +272,10 @@ class Plant:
         self._grasping = np.zeros(n, dtype=bool)
         self._retracting = np.zeros(n, dtype=bool)
         self._voluntary = np.zeros(n, dtype=bool)
-        self._gripped = np.zeros(n, dtype=bool)
         self._touched = np.zeros(n, dtype=bool)  # the bit has touched the surface
-        self._drove = np.zeros(n, dtype=bool)  # the hand has touched the handle
+        self._drove = np.zeros(n, dtype=bool)  # the person has started to drive
+        self._resting = np.zeros(n, dtype=bool)
+        self.f_vol = np.zeros(n)  # the person's intentional force on the handle (no tremor), N
         self._grip_rate = np.zeros(n)
         self.grip = np.zeros(n)
         self.x_des = self.x.copy()
@@ -314,8 +353,10 @@ class Plant:
             limit = self.grasp[r]
             self.x_des[r] = self._from[r] = self._to[r] = x  # the hand meets the handle
             self._grip_rate[r] = 1.0 / self.grasp[r]
-        elif activity == APPROACH:
+        elif activity == REST:
             self.grip[r], self._grip_rate[r] = 1.0, 0.0
+            limit = self.rest[r]
+        elif activity == APPROACH:
             limit = self._begin_motion(r, self.surface_m[r] - self.gap[r], self.approach[r])
             feel = FEEL_N
         elif activity == PAUSE:
@@ -340,9 +381,9 @@ class Plant:
         self._pushing[r] = activity in (PUSH, SEEN)
         self._hold[r] = activity == HOLD
         self._grasping[r] = activity == GRASP
+        self._resting[r] = activity in (GRASP, REST)
         self._retracting[r] = activity == RETRACT
         self._voluntary[r] = APPROACH <= activity <= CREEP or activity == RETRACT
-        self._gripped[r] = activity >= GRASP
 
     def _begin_motion(self, r: int, to: float, duration: float) -> float:
         self._from[r] = self.x_des[r]
@@ -395,15 +436,21 @@ class Plant:
         push = self._push_from + (self.push_n - self._push_from) * rise + keener
         release = self._retracting * np.maximum(1.0 - t / 0.25, 0.0)
         carry = self.ff * self.v_des + self.ff_kg * self.a_des
-        ff = np.where(pushing, push, carry + release * self.push_n)
-        voluntary = self._voluntary
-        damping = self.b_h + voluntary * self.track
-        stiffness = self.k_h + voluntary * (self.track * VOLUNTARY_POSITION_GAIN)
+        ff = np.where(pushing, push, carry + release * self.push_n + self._resting * self.rest_n)
+        # The arm's own impedance acts at once (stiffer while pushing); the voluntary
+        # correction acts on the motion seen one visuomotor delay ago.
+        damping = np.where(pushing, self.b_push, self.b_h)
+        stiffness = np.where(pushing, self.k_push, self.k_h)
+        seen = (self._hist_i - self._delay) % self._hist_len
+        x_seen = self._x_hist[self._rows, seen]
+        v_seen = self._v_hist[self._rows, seen]
+        track = self._voluntary * self.track
         arm = (
             ff
             + self.m_h * (self.a_des - self.a)
             + damping * (self.v_des - self.v)
             + stiffness * (self.x_des - self.x)
+            + track * ((self.v_des - v_seen) + VOLUNTARY_POSITION_GAIN * (self.x_des - x_seen))
         )
         tr = self._tremor
         drive = z[:, 3] * self._tr_gain
@@ -413,7 +460,8 @@ class Plant:
         noise = self._grasping * (self.grasp_noise * (0.5 + z[:, 2]))
         self._motor += self._k_motor * (z[:, 5] - self._motor)
         motor = pushing * (self.motor_noise * push * self._g_motor * self._motor)
-        f = self.grip * (arm + self.tremor_n * new + motor) + noise
+        self.f_vol = self.grip * arm
+        f = self.f_vol + self.grip * (self.tremor_n * new + motor) + noise
         limit = cfg.max_human_force_n
         return np.minimum(np.maximum(f, -limit), limit)
 
@@ -426,6 +474,10 @@ class Plant:
             self._refill()
         z = self._noise[:, self._k]
         self._k += 1
+        # What the participant sees of the motion: this cycle's start, kept for the delay.
+        self._hist_i = (self._hist_i + 1) % self._hist_len
+        self._x_hist[:, self._hist_i] = self.x
+        self._v_hist[:, self._hist_i] = self.v
         self._participant(phase)
         a_bw, decay = rob.bandwidth_rad_s, self._decay
         mod = 1.0 + 0.3 * z[:, 4]
@@ -451,20 +503,26 @@ class Plant:
                 self.onset_contact_s[new_contact] = self.t_s
                 self._touched |= new_contact
         self.f_h = self._human_force(z)
+        # Driving begins when the intentional force first exceeds the labelling threshold
+        # (touching the surface first, should it happen, starts it too).
+        start = (np.abs(self.f_vol) > DRIVE_ONSET_N) | self._touched
+        if (start > self._drove).any():
+            new_drive = start > self._drove
+            self.onset_driving_s[new_drive] = self.t_s
+            self._drove |= new_drive
+            self._motor_on |= new_drive
         drill = cfg.drill
         amp = (drill.vibration_air_n + (self.f_env > 0.0) * self._vib_extra) * mod
+        amp = amp * self._motor_on
         self._vib_phase = (self._vib_phase + self.w_vib * self.dt_loop) % (2 * np.pi)
         vib = amp * np.sin(self._vib_phase)
         self._cut += self._k_cut * (z[:, 6] - self._cut)
         self.f_env = self.f_env * (1.0 + self.cut_noise * self._g_cut * self._cut)
         self.f_int = self.f_h - self.f_env - rob.drill_kg * self.a + vib
         self.f_h = self.f_h + cfg.sensors.handle_vibration * vib
-        gripped = self._gripped
-        if (gripped > self._drove).any():
-            new_drive = gripped > self._drove
-            self.onset_driving_s[new_drive] = self.t_s
-            self._drove |= new_drive
-        # Idle until the grip, Driving until the first touch, Contact from then on.
+        self.bias_int += self._drift_int
+        self.bias_h += self._drift_h
+        # Idle until driving starts, Driving until the first touch, Contact from then on.
         self.truth[:] = np.maximum(DRIVING * self._drove, CONTACT * self._touched)
         x_q = self._quantise(self.x)
         self.v_meas = (x_q - self._x_meas_prev) / self.dt_loop
@@ -472,5 +530,9 @@ class Plant:
         self.x_meas = x_q
 
     def depth_m(self) -> np.ndarray:
+        """The hole's depth below the surface (material removed; no elastic press), m."""
+        return self.hole_m.copy()
+
+    def tip_m(self) -> np.ndarray:
         """How far the bit tip is below the surface (elastic press included), m."""
         return np.maximum(self.x - self.surface_m, 0.0)

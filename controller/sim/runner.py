@@ -32,8 +32,8 @@ class TrialRun:
     onsets_s: dict[str, float]  # true onsets: driving, contact (s, trial clock)
     outcome: str  # done, aborted, faulted
     reason: str = ""
-    hole_depth_m: float = 0.0
-    extra: dict[str, float] = field(default_factory=dict)
+    hole_depth_m: float = 0.0  # the deepest hole (holes only deepen), m
+    extra: dict[str, float] = field(default_factory=dict)  # hole_at_target_m: at RETRACT
 
 
 def run_trials(
@@ -77,7 +77,11 @@ def run_trials(
     plant = Plant(scenes, pcfg)
     loop = ControlLoop(loop_config, conditions, source_factory(n, rate))
     rows = np.arange(n)
-    loop.start_trials(rows, plant.x.copy(), plant.surface_m.copy(), homed=True)
+    known = np.array([s.surface_registered for s in scenes])
+    surface = np.where(known, plant.surface_m, np.nan)
+    stiffness = np.array([s.stiffness_npm for s in scenes], dtype=float)
+    loop.start_trials(rows, plant.x.copy(), surface, homed=True, stiffness_npm=stiffness)
+    hole_at_target = np.full(n, np.nan)
     ids = np.asarray(trial_ids if trial_ids is not None else np.arange(1, n + 1), dtype=np.int64)
     max_steps = int((loop_config.trial.timeout_s + 5.0) * rate)
     dt = 1.0 / rate
@@ -125,6 +129,9 @@ def run_trials(
         col["truth"] = obs.truth
         col["phase"] = loop.phase
         k += 1
+        first = (loop.phase >= PHASE.TARGET) & np.isnan(hole_at_target)
+        if first.any():
+            hole_at_target[first] = plant.hole_m[first]
         finished = alive & (loop.phase >= PHASE.DONE)
         if finished.any():
             end_step[finished] = step
@@ -154,6 +161,7 @@ def run_trials(
                 outcome=outcome,
                 reason=loop.lifecycle.reason[r] or ("timeout" if end_step[r] < 0 else ""),
                 hole_depth_m=float(plant.hole_m[r]),
+                extra={"hole_at_target_m": float(hole_at_target[r])},
             )
         )
     return runs

@@ -4,6 +4,12 @@
     phrilab simulate --preset paper-training --seed 1 --out studies/training --json
     phrilab simulate --preset paper-testing --participants 2 --reps 1 --conditions C1,C3 \\
         --material cardboard --rpm 4500 --labels rules --rate 1000 --out /tmp/small
+    phrilab simulate --preset paper-testing --conditions C1,F200,FO200 --population hesitant \
+        --world sensor_noise_scale=3,bias_drift_scale=3,robot_bandwidth_scale=0.5 --out /tmp/w
+
+`--world` sets the simulated world's parameters (analysis.study.WorldSpec, listed in
+docs/simulation.md); `--json` prints per condition the metrics' means and "max_depth_mm", the
+deepest hole of the condition's trials.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from analysis.study import (
     PRESETS,
     SUMMARY_KEYS,
     check_labels,
+    parse_world,
     plan_study,
     preset,
     simulate_study,
@@ -43,6 +50,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--profile", choices=("population", "fast"), help="participants: drawn, or the fast one"
     )
+    parser.add_argument(
+        "--population", metavar="NAME", help="participants' population: testing, training, hesitant"
+    )
+    parser.add_argument(
+        "--world",
+        metavar="KEY=VALUE,...",
+        help="world parameters, e.g. motor_whole_trial=false,sensor_noise_scale=3 "
+        "(docs/simulation.md)",
+    )
     parser.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per CPU)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -65,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
         rate_hz=args.rate,
         surface_m=args.surface,
         profile=args.profile,
+        population=args.population,
+        world=None if args.world is None else parse_world(args.world),
     )
     out = Path(args.out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
