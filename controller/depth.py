@@ -52,6 +52,7 @@ class DepthEstimator:
         self.surface_m: Value = xp.full(batch, np.nan)  # NaN until registered or found
         self.compliance_mpn: Value = xp.full(batch, 0.0)  # 1 / k_reg, 0 = unregistered
         self.depth_m: Value = xp.full(batch, 0.0)
+        self.press_m: Value = xp.full(batch, 0.0)  # the compression compensated, m
         self._v_prev: Value = xp.full(batch, 0.0)
 
     def arm(self, row: int, surface_m: float, stiffness_npm: float) -> None:
@@ -69,15 +70,19 @@ class DepthEstimator:
         """This cycle's depth (B,) in m (0 where the surface is not known yet)."""
         xp = self.xp
         accel = (v - self._v_prev) * self.rate_hz
-        self._v_prev = v
+        self._v_prev = xp.where(xp.isfinite(v), v, self._v_prev)
         raw = f_h - f_int - self.drill_kg * accel
+        # A non-finite sample (a safe stop follows) must not poison the filter for the trial.
+        raw = xp.where(xp.isfinite(raw), raw, self.force_n)
         self.force_n = self.force_n + self._k * (raw - self.force_n)
         press = xp.maximum(self.force_n, 0.0) * self.compliance_mpn
+        self.press_m = press
         # NaN surfaces compare False: a surface not yet known can be found this cycle.
         unknown = xp.invert(self.surface_m == self.surface_m)
         found = unknown & (self.force_n > self.contact_force_n) & (v >= 0.0)
         if xp.any(found):
             self.surface_m = xp.where(found, x - press, self.surface_m)
         depth = xp.maximum(x - self.surface_m - press, 0.0)
+        depth = xp.where(xp.isfinite(depth), depth, self.depth_m)
         self.depth_m = xp.where(self.surface_m == self.surface_m, depth, 0.0)
         return self.depth_m

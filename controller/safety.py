@@ -118,10 +118,10 @@ class Safety:
         v: Value,
         f_int: Value,
         f_h: Value,
-        depth_excess_m: Value = -np.inf,
+        depth_excess_m: Value | None = None,
     ) -> Value:
         """The command to send, (B,) m/s, given the admittance output and this cycle's state;
-        depth_excess_m: depth - depth limit (m, >= 0 at or past the limit)."""
+        depth_excess_m: depth - depth limit (m, >= 0 at or past the limit; None: no limit)."""
         xp, lim = self.xp, self.limits
         finite = xp.isfinite(v_adm) & xp.isfinite(x) & xp.isfinite(v)
         finite = finite & xp.isfinite(f_int) & xp.isfinite(f_h)
@@ -133,7 +133,7 @@ class Safety:
         vmax = lim.v_max_mps
         clamped = xp.abs(cmd) > vmax
         cmd = xp.minimum(xp.maximum(cmd, -vmax), vmax)
-        deep = depth_excess_m >= 0.0
+        deep = False if depth_excess_m is None else depth_excess_m >= 0.0
         if xp.any(deep):
             wall = xp.maximum(-lim.depth_wall_per_s * depth_excess_m, -vmax)
             cmd = xp.where(deep, xp.minimum(cmd, wall), cmd)

@@ -40,6 +40,7 @@ class TrialSettings:
     contact_force_n: float = 3.0  # tool-side contact force that finds the surface
     drill_kg: float = 1.0  # mass between the two force sensors (station)
     contact_filter_hz: float = 10.0  # low-pass of the contact force estimate
+    stiffness_tolerance: float = 0.25  # the depth limit assumes k_e up to k_reg (1 + this)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -84,6 +85,7 @@ class TrialLifecycle:
             batch, rate_hz, s.contact_force_n, s.drill_kg, s.contact_filter_hz, xp
         )
         self.depth_m: Value = xp.full(batch, 0.0)
+        self._tolerance = s.stiffness_tolerance / (1.0 + s.stiffness_tolerance)
         self.excess_m: Value = xp.full(batch, -np.inf)  # depth - limit while live
         self.max_depth_m: Value = xp.full(batch, 0.0)
         self.elapsed_s: Value = xp.full(batch, 0.0)  # since START
@@ -167,7 +169,10 @@ class TrialLifecycle:
         depth = self.estimator.update(x, v, f_int, f_h)
         self.depth_m = xp.where(self._live, depth, 0.0)
         self.max_depth_m = xp.maximum(self.max_depth_m, self.depth_m)
-        self.excess_m = xp.where(self._live, self.depth_m - self.limit_m, -np.inf)
+        # The limit takes the least compression the registration allows (the stiffest
+        # workpiece it admits), so an error in k_reg cannot carry the hole past it.
+        safe = self.depth_m + self.estimator.press_m * self._tolerance
+        self.excess_m = xp.where(self._live, safe - self.limit_m, -np.inf)
         return self.depth_m
 
     def homing_command(self, x: Value) -> Value:

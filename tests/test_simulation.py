@@ -25,7 +25,7 @@ from analysis.study import (
 )
 from controller.errors import InputError
 from controller.sim.material import PRESETS, load_material
-from controller.sim.participant import draw_participant
+from controller.sim.participant import DRIVE_ONSET_N, draw_participant
 from controller.trialfile import read_trial
 from controller.wire import PHASE
 
@@ -172,10 +172,41 @@ def test_ground_truth_follows_the_physics() -> None:
     t_contact = t[np.argmax(truth == 2)]
     assert abs(t_drive - run.onsets_s["driving"]) <= 1 / 500 + 1e-9
     assert abs(t_contact - run.onsets_s["contact"]) <= 1 / 500 + 1e-9
-    # Before the grip nobody pushes: the handle force is sensor noise and bias only.
-    assert np.abs(rec["f_h_n"][truth == 0]).max() < 1.5
+    # Before the hand reaches the handle (0.2 s reaction + 0.3 s reach) only the sensors'
+    # noise, bias and the drill's vibration show; Idle ends below a few newtons.
+    early = t < 0.4
+    assert np.abs(rec["f_h_n"][early]).max() < 0.6
+    assert np.abs(rec["f_h_n"][truth == 0]).max() < DRIVE_ONSET_N + 1.5
     # At contact the bit is at the surface.
     assert abs(rec["x_m"][np.argmax(truth == 2)] - spec.surface_m) < 0.002
+
+
+def test_a_resting_hand_with_tremor_is_idle_and_driving_starts_with_intent() -> None:
+    """Truth Driving is the paper's label (first intentional force above a threshold), not
+    the touch: a hand resting on the handle, tremor and all, is Idle."""
+    from controller.sim.participant import FAST, draw_trial
+    from controller.sim.plant import REST, Plant, PlantConfig, Scene
+
+    person = replace(FAST, rest_p=1.0, rest_n=0.8, tremor_n=0.6)
+    intent = draw_trial(person, np.random.default_rng(2))
+    assert intent.rest_s >= 0.3
+    scene = Scene(person, intent, load_material("cardboard"), 4500.0, 0.2, seed=4)
+    plant = Plant([scene], PlantConfig(rate_hz=500.0))
+    resting, truth, f_vol = [], [], []
+    for _ in range(2500):
+        plant.measure()
+        plant.advance(np.array([0.0]), np.array([PHASE.ARMED], dtype=np.int8))
+        resting.append(plant.activity[0] == REST)
+        truth.append(int(plant.truth[0]))
+        f_vol.append(float(plant.f_vol[0]))
+    resting_ = np.array(resting)
+    truth_ = np.array(truth)
+    f_h_rest = np.array(f_vol)[resting_]
+    assert resting_.sum() >= 0.3 * 500 - 1
+    assert np.all(truth_[resting_] == 0)  # resting: Idle
+    assert 0.3 < np.median(f_h_rest) < DRIVE_ONSET_N  # a small resting force
+    onset = int(np.argmax(truth_ == 1))
+    assert abs(f_vol[onset]) > DRIVE_ONSET_N >= max(abs(f) for f in f_vol[:onset])
 
 
 @pytest.mark.slow
@@ -214,22 +245,31 @@ def test_calibration_targets() -> None:
     assert share(3, 1.0, 6.0) >= 0.85
 
 
-def test_plant_stability_threshold_by_analysis() -> None:
-    ply = PRESETS["plywood"]
-    ioac = critical_damping(plant_contact_loop(ply, alpha=1.0)).b_critical_nspm
-    foac = critical_damping(plant_contact_loop(ply, alpha=0.85)).b_critical_nspm
-    assert 250.0 < ioac < 300.0
+@pytest.mark.parametrize("material", ["cardboard", "plywood"])
+def test_plant_stability_threshold_by_analysis(material: str) -> None:
+    """The paper's map (its testing system): the IOAC threshold at m = 50 lies in 250-300 on
+    the testing workpiece, so b_low = 200 is unstable in Contact there; plywood is stiffer."""
+    mat = PRESETS[material]
+    ioac = critical_damping(plant_contact_loop(mat, alpha=1.0)).b_critical_nspm
+    foac = critical_damping(plant_contact_loop(mat, alpha=0.85)).b_critical_nspm
+    if material == "cardboard":
+        assert 250.0 < ioac < 300.0
+    else:
+        ioac_card = critical_damping(plant_contact_loop(PRESETS["cardboard"])).b_critical_nspm
+        assert ioac > ioac_card
     assert foac < 0.6 * ioac  # FOAC 0.85 lowers the threshold clearly
 
 
 @pytest.mark.slow
 def test_plant_stability_threshold_by_simulation() -> None:
-    ply = PRESETS["plywood"]
-    ioac = contact_growth(ply, [240.0, 290.0])
-    assert not ioac[0].stable  # below the threshold the contact oscillation grows
-    assert ioac[1].stable
-    assert ioac[0].ratio > 1.5 and ioac[1].ratio < 0.5
-    foac = contact_growth(ply, [150.0], alpha=0.85)
+    """An independent check of the analysis on the testing workpiece: the contact oscillation
+    grows at b_low = 200 and decays above the threshold; FOAC 0.85 is stable far below it."""
+    card = PRESETS["cardboard"]
+    ioac = contact_growth(card, [200.0, 240.0, 300.0])
+    assert not ioac[0].stable and not ioac[1].stable  # below the threshold it grows
+    assert ioac[2].stable
+    assert ioac[0].ratio > 1.5 and ioac[2].ratio < 0.7
+    foac = contact_growth(card, [150.0], alpha=0.85)
     assert foac[0].stable  # far below the IOAC threshold, FOAC 0.85 is still stable
 
 

@@ -14,12 +14,17 @@ RATE = 500.0
 DT = 1.0 / RATE
 
 
-def script(life: TrialLifecycle, steps: list[tuple[int, float, int]]) -> list[tuple[int, ...]]:
-    """Run (label, x, cycles) segments on row 0; the phase after every cycle."""
+def script(
+    life: TrialLifecycle, steps: list[tuple[int, float, int]], force_n: float = 0.0
+) -> list[tuple[int, ...]]:
+    """Run (label, x, cycles) segments on row 0 with a tool-side contact force (F_h - F_int);
+    the phase after every cycle."""
     phases = []
     for label, x, n in steps:
         for _ in range(n):
-            life.step(np.array([label], dtype=np.int8), np.array([x]))
+            xs = np.array([x])
+            life.measure(xs, np.zeros(1), np.zeros(1), np.array([force_n]))
+            life.step(np.array([label], dtype=np.int8), xs)
             phases.append(int(life.phase[0]))
     return phases
 
@@ -70,16 +75,74 @@ def test_full_trial_with_a_calibrated_surface() -> None:
     assert life.depth_m[0] == 0.0  # depth reads 0 once retracted
 
 
-def test_depth_from_the_contact_position_when_the_surface_is_unknown() -> None:
-    life = TrialLifecycle(1, RATE)
+FAST_FILTER = TrialSettings(contact_filter_hz=2000.0)  # the contact force settles in a cycle
+
+
+def test_the_surface_is_found_by_contact_force_never_by_the_label() -> None:
+    """A Contact verdict far from the workpiece sets no surface (issue 14's phantom surface);
+    the first tool-side force above the threshold while moving in does."""
+    life = TrialLifecycle(1, RATE, FAST_FILTER)
     life.arm(np.array([0]), surface_m=np.array([np.nan]), homed=True)
-    assert life.phase[0] == P.ARMED
-    script(life, [(DRIVING, 0.05, 5), (CONTACT, 0.15, 1)])
-    assert life.phase[0] == P.CONTACT and life.ref_m[0] == 0.15
-    script(life, [(CONTACT, 0.153, 1)])
+    script(life, [(DRIVING, 0.05, 5), (CONTACT, 0.15, 600)])  # a false Contact, no force
+    assert life.phase[0] == P.CONTACT and np.isnan(life.ref_m[0]) and life.depth_m[0] == 0.0
+    script(life, [(CONTACT, 0.2, 1)], force_n=2.0)  # below the contact threshold
+    assert np.isnan(life.ref_m[0])
+    script(life, [(CONTACT, 0.2, 1)], force_n=10.0)
+    assert life.ref_m[0] == 0.2  # unregistered workpiece: no compression compensation
+    script(life, [(CONTACT, 0.203, 1)], force_n=10.0)
     assert life.depth_m[0] == pytest.approx(0.003) and life.phase[0] == P.CONTACT
-    script(life, [(CONTACT, 0.155, 1)])
+    script(life, [(CONTACT, 0.2051, 1)], force_n=10.0)
     assert life.phase[0] == P.TARGET
+
+
+def test_pulling_back_against_the_handle_finds_no_surface() -> None:
+    life = TrialLifecycle(1, RATE, FAST_FILTER)
+    life.arm(np.array([0]), surface_m=np.array([np.nan]), homed=True)
+    x, v = np.array([0.1]), np.array([-0.02])
+    for _ in range(5):  # moving away from the workpiece with F_h - F_int = 10 N
+        life.measure(x, v, np.zeros(1), np.array([10.0]))
+    assert np.isnan(life.ref_m[0])
+
+
+@pytest.mark.parametrize(
+    ("stiffness_npm", "force_n", "x_m", "depth_mm"),
+    [
+        (np.nan, 20.0, 0.206, 6.0),  # unregistered: the tip's depth
+        (10000.0, 20.0, 0.206, 4.0),  # 2 mm of elastic compression taken off
+        (20000.0, 20.0, 0.206, 5.0),
+        (10000.0, 0.0, 0.206, 6.0),  # no force, no compression
+        (10000.0, 20.0, 0.201, 0.0),  # pressed in but not yet cut: depth 0, never negative
+    ],
+)
+def test_depth_compensates_the_registered_compression(
+    stiffness_npm: float, force_n: float, x_m: float, depth_mm: float
+) -> None:
+    life = TrialLifecycle(1, RATE, FAST_FILTER)
+    life.arm(np.array([0]), np.array([0.2]), homed=True, stiffness_npm=np.array([stiffness_npm]))
+    for _ in range(3):
+        life.measure(np.array([x_m]), np.zeros(1), np.zeros(1), np.array([force_n]))
+    assert life.depth_m[0] * 1e3 == pytest.approx(depth_mm, abs=1e-9)
+
+
+def test_depth_limit_shows_retract_whatever_the_label() -> None:
+    """A classifier that never says Contact: RETRACT at target + margin, from Driving."""
+    settings = TrialSettings(contact_filter_hz=2000.0, depth_margin_m=0.001)
+    life = TrialLifecycle(1, RATE, settings)
+    life.arm(np.array([0]), np.array([0.2]), homed=True)
+    phases = script(life, [(DRIVING, 0.1, 5), (DRIVING, 0.2055, 5), (DRIVING, 0.2061, 1)], 15.0)
+    assert phases[9] == P.DRIVING  # past the target, but not in Contact: no RETRACT yet
+    assert phases[10] == P.TARGET and life.excess_m[0] == pytest.approx(0.0001)
+
+
+def test_the_limit_allows_for_the_registration_tolerance() -> None:
+    """With k_reg registered, the limit assumes the stiffest workpiece the tolerance admits."""
+    settings = TrialSettings(contact_filter_hz=2000.0, stiffness_tolerance=0.25)
+    life = TrialLifecycle(1, RATE, settings)
+    life.arm(np.array([0]), np.array([0.2]), homed=True, stiffness_npm=np.array([10000.0]))
+    for _ in range(3):  # depth 5.0 mm after 2 mm of compression; at k 12500 it would be 5.4
+        life.measure(np.array([0.207]), np.zeros(1), np.zeros(1), np.array([20.0]))
+    assert life.depth_m[0] == pytest.approx(0.005)
+    assert life.excess_m[0] == pytest.approx(0.0054 - 0.006)
 
 
 def test_contact_straight_from_armed_passes_through_driving() -> None:
