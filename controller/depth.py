@@ -6,13 +6,17 @@ Per cycle and row (a real robot has no hole to look at):
                                             disagree by, less the drill body's inertia (m_d a,
                                             a from the measured velocity), low-passed at
                                             `filter_hz` (spindle vibration, sensor noise)
-    surface s: the registered surface_x_m given at arm; else x - F_c / k_reg at the first
-               cycle where F_c > contact_force_n while the tool moves toward the workpiece
-               (v >= 0). Never from the classifier's verdict.
-    depth = max(x - s - F_c / k_reg, 0)     the tip's depth less the elastic compression of
+    surface s: the registered surface_x_m given at arm; else x - F_c / k_reg - v tau at the
+               first cycle where F_c > contact_force_n while the tool moves toward the
+               workpiece (v >= 0); tau = 1 / (2 pi filter_hz) undoes the filter's lag (the
+               true force is about F_c + tau k v). Never from the classifier's verdict (the
+               spindle's vibration, larger in the material, is why F_c is filtered first).
+    depth = max(x - s - F_p / k_reg, 0)     the tip's depth less the elastic compression of
                                             the workpiece, k_reg its registered contact
-                                            stiffness; unregistered (k_reg = inf): no
-                                            compensation, so depth >= the hole's depth.
+                                            stiffness, F_p the contact force low-passed
+                                            further (`compression_hz`: the cutting force
+                                            fluctuates without the bit moving); unregistered
+                                            (k_reg = inf): no compensation, depth >= hole.
 
 Values are (B,) arrays (VECTOR) or one row's scalars (SCALAR); see controller.xp.
 """
@@ -30,7 +34,8 @@ class DepthEstimator:
     """Contact force, surface and depth per row. `update` once per cycle, `arm` per trial.
 
     contact_force_n: F_c (N) that means the bit touches; drill_kg: m_d, the mass between the
-    two sensors (kg); filter_hz: the low-pass on F_c (Hz); rate_hz: the loop rate.
+    two sensors (kg); filter_hz: the low-pass on F_c (Hz); compression_hz: the one on F_p (Hz);
+    rate_hz: the loop rate.
     """
 
     def __init__(
@@ -40,6 +45,7 @@ class DepthEstimator:
         contact_force_n: float = 3.0,
         drill_kg: float = 1.0,
         filter_hz: float = 10.0,
+        compression_hz: float = 2.0,
         xp: Namespace = VECTOR,
     ) -> None:
         self.xp = xp
@@ -48,6 +54,9 @@ class DepthEstimator:
         self.contact_force_n = contact_force_n
         self.drill_kg = drill_kg
         self._k = 1.0 - math.exp(-2.0 * math.pi * filter_hz / rate_hz)
+        self._lag_s = 1.0 / (2.0 * math.pi * filter_hz)
+        self._kp = 1.0 - math.exp(-2.0 * math.pi * compression_hz / rate_hz)
+        self.press_force_n: Value = xp.full(batch, 0.0)  # F_p, N
         self.force_n: Value = xp.full(batch, 0.0)  # F_c, N
         self.surface_m: Value = xp.full(batch, np.nan)  # NaN until registered or found
         self.compliance_mpn: Value = xp.full(batch, 0.0)  # 1 / k_reg, 0 = unregistered
@@ -64,6 +73,7 @@ class DepthEstimator:
         compliance = 1.0 / stiffness_npm if registered else 0.0
         self.compliance_mpn = put(self.compliance_mpn, row, compliance)
         self.force_n = put(self.force_n, row, 0.0)
+        self.press_force_n = put(self.press_force_n, row, 0.0)
         self.depth_m = put(self.depth_m, row, 0.0)
 
     def update(self, x: Value, v: Value, f_int: Value, f_h: Value) -> Value:
@@ -75,13 +85,15 @@ class DepthEstimator:
         # A non-finite sample (a safe stop follows) must not poison the filter for the trial.
         raw = xp.where(xp.isfinite(raw), raw, self.force_n)
         self.force_n = self.force_n + self._k * (raw - self.force_n)
-        press = xp.maximum(self.force_n, 0.0) * self.compliance_mpn
+        self.press_force_n = self.press_force_n + self._kp * (self.force_n - self.press_force_n)
+        press = xp.maximum(self.press_force_n, 0.0) * self.compliance_mpn
         self.press_m = press
         # NaN surfaces compare False: a surface not yet known can be found this cycle.
         unknown = xp.invert(self.surface_m == self.surface_m)
         found = unknown & (self.force_n > self.contact_force_n) & (v >= 0.0)
         if xp.any(found):
-            self.surface_m = xp.where(found, x - press, self.surface_m)
+            at = x - xp.maximum(self.force_n, 0.0) * self.compliance_mpn - v * self._lag_s
+            self.surface_m = xp.where(found, at, self.surface_m)
         depth = xp.maximum(x - self.surface_m - press, 0.0)
         depth = xp.where(xp.isfinite(depth), depth, self.depth_m)
         self.depth_m = xp.where(self.surface_m == self.surface_m, depth, 0.0)

@@ -300,6 +300,7 @@ class Controller:
         model: str | None,
         prepared: tuple[SubtaskSource, dict[str, Any] | None] | None = None,
         snapshot: dict[str, Any] | None = None,
+        workpiece_stiffness_npm: float | None = None,
     ) -> dict[str, Any]:
         if self._running():
             raise InputError(f"trial {self.trial_id} is running: end or abort it first")
@@ -326,6 +327,7 @@ class Controller:
                 "condition": self._condition_snapshot,
                 "target_depth_m": target_depth_m,
                 "surface_x_m": surface_x_m,
+                "workpiece_stiffness_npm": workpiece_stiffness_npm,
                 "source": source,
                 "model": self.model,
                 "robot": self.cfg.robot,
@@ -340,6 +342,9 @@ class Controller:
             surface,
             np.array([target_depth_m]),
             [condition],
+            stiffness_npm=np.array(
+                [np.nan if workpiece_stiffness_npm is None else workpiece_stiffness_npm]
+            ),
         )
         self.robot.show(self.phase)  # a simulated participant starts its attempt this cycle
         self.event(EventKind.PHASE, self.phase, text="armed")

@@ -133,10 +133,12 @@ class Safety:
         vmax = lim.v_max_mps
         clamped = xp.abs(cmd) > vmax
         cmd = xp.minimum(xp.maximum(cmd, -vmax), vmax)
-        deep = False if depth_excess_m is None else depth_excess_m >= 0.0
-        if xp.any(deep):
-            wall = xp.maximum(-lim.depth_wall_per_s * depth_excess_m, -vmax)
-            cmd = xp.where(deep, xp.minimum(cmd, wall), cmd)
+        deep: Value = False
+        if depth_excess_m is not None:
+            deep = depth_excess_m >= 0.0
+            if xp.any(deep):
+                wall = xp.maximum(-lim.depth_wall_per_s * depth_excess_m, -vmax)
+                cmd = xp.where(deep, xp.minimum(cmd, wall), cmd)
         dv = lim.a_max_mps2 * self.dt
         lo, hi = self.v_ref - dv, self.v_ref + dv
         limited = (cmd < lo) | (cmd > hi)

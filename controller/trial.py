@@ -40,6 +40,7 @@ class TrialSettings:
     contact_force_n: float = 3.0  # tool-side contact force that finds the surface
     drill_kg: float = 1.0  # mass between the two force sensors (station)
     contact_filter_hz: float = 10.0  # low-pass of the contact force estimate
+    compression_filter_hz: float = 2.0  # ... and of the force the compression is taken from
     stiffness_tolerance: float = 0.25  # the depth limit assumes k_e up to k_reg (1 + this)
 
     def __post_init__(self) -> None:
@@ -82,7 +83,13 @@ class TrialLifecycle:
         self.limit_m: Value = xp.full(batch, s.target_depth_m + s.depth_margin_m)
         self.surface_m: Value = xp.full(batch, np.nan)  # registered surface, NaN = detect
         self.estimator = DepthEstimator(
-            batch, rate_hz, s.contact_force_n, s.drill_kg, s.contact_filter_hz, xp
+            batch,
+            rate_hz,
+            s.contact_force_n,
+            s.drill_kg,
+            s.contact_filter_hz,
+            s.compression_filter_hz,
+            xp,
         )
         self.depth_m: Value = xp.full(batch, 0.0)
         self._tolerance = s.stiffness_tolerance / (1.0 + s.stiffness_tolerance)

@@ -277,6 +277,16 @@ def parse_command(raw: Any) -> Command:
             if not (math.isfinite(surface) and -1.0 <= surface <= 2.0):
                 raise InputError(f"{where}: surface_x_m out of range: {surface!r}")
             fields["surface_x_m"] = float(surface)
+        stiffness = raw.get("workpiece_stiffness_npm")
+        if stiffness is not None:
+            if isinstance(stiffness, bool) or not isinstance(stiffness, int | float):
+                raise InputError(f"{where}: workpiece_stiffness_npm must be a number or null")
+            if not (math.isfinite(stiffness) and 100.0 <= stiffness <= 1e8):
+                raise InputError(
+                    f"{where}: workpiece_stiffness_npm must be 100-1e8 N/m, got {stiffness!r}"
+                )
+            stiffness = float(stiffness)
+        fields["workpiece_stiffness_npm"] = stiffness
         source = raw.get("source", "model" if raw.get("model") else "oracle")
         if source not in SOURCES:
             raise InputError(f"{where}: source must be one of {', '.join(SOURCES)}")
@@ -300,7 +310,15 @@ def parse_command(raw: Any) -> Command:
 
 
 _ALLOWED: Final = {
-    "arm": ("trial_id", "condition", "target_depth_m", "surface_x_m", "model", "source"),
+    "arm": (
+        "trial_id",
+        "condition",
+        "target_depth_m",
+        "surface_x_m",
+        "workpiece_stiffness_npm",
+        "model",
+        "source",
+    ),
     "abort": ("reason",),
     "estop": ("reason",),
     "load_model": ("path",),

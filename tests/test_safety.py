@@ -190,3 +190,24 @@ def test_passivity_observer_quiet_for_a_passive_admittance(alpha: float) -> None
 def test_limits_are_validated(kwargs: dict[str, float], field: str) -> None:
     with pytest.raises(InputError, match=field):
         SafetyLimits(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("v_adm", "excess_m", "v_ref", "flagged"),
+    [
+        (0.01, -0.0001, 0.01, False),  # short of the limit: free
+        (0.01, 0.0, 0.0, True),  # at the limit: nothing further in
+        (-0.02, 0.0, -0.02, True),  # pulling out stays free
+        (0.01, 0.0002, -0.02, True),  # past it: backed out, 100 /s x 0.2 mm
+        (-0.05, 0.0002, -0.05, True),  # already pulling out faster than the wall asks
+        (0.01, 0.01, -0.3, True),  # far past: backed out at no more than v_max
+    ],
+)
+def test_depth_limit_blocks_motion_further_in_and_backs_out_past_it(
+    v_adm: float, excess_m: float, v_ref: float, flagged: bool
+) -> None:
+    s = Safety(1, RATE, FREE)
+    out = s.step(one(v_adm), one(0.2), one(0.0), one(5.0), one(20.0), one(excess_m))
+    assert float(out[0]) == pytest.approx(v_ref)
+    assert (F.DEPTH_LIMIT in SafetyFlag(int(s.flags[0]))) == flagged
+    assert not s.latched[0]  # not a latched stop: it holds while the depth is past the limit

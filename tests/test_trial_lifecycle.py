@@ -75,7 +75,9 @@ def test_full_trial_with_a_calibrated_surface() -> None:
     assert life.depth_m[0] == 0.0  # depth reads 0 once retracted
 
 
-FAST_FILTER = TrialSettings(contact_filter_hz=2000.0)  # the contact force settles in a cycle
+FAST_FILTER = TrialSettings(
+    contact_filter_hz=2000.0, compression_filter_hz=2000.0
+)  # the contact force settles in a cycle
 
 
 def test_the_surface_is_found_by_contact_force_never_by_the_label() -> None:
@@ -126,7 +128,9 @@ def test_depth_compensates_the_registered_compression(
 
 def test_depth_limit_shows_retract_whatever_the_label() -> None:
     """A classifier that never says Contact: RETRACT at target + margin, from Driving."""
-    settings = TrialSettings(contact_filter_hz=2000.0, depth_margin_m=0.001)
+    settings = TrialSettings(
+        contact_filter_hz=2000.0, compression_filter_hz=2000.0, depth_margin_m=0.001
+    )
     life = TrialLifecycle(1, RATE, settings)
     life.arm(np.array([0]), np.array([0.2]), homed=True)
     phases = script(life, [(DRIVING, 0.1, 5), (DRIVING, 0.2055, 5), (DRIVING, 0.2061, 1)], 15.0)
@@ -136,7 +140,9 @@ def test_depth_limit_shows_retract_whatever_the_label() -> None:
 
 def test_the_limit_allows_for_the_registration_tolerance() -> None:
     """With k_reg registered, the limit assumes the stiffest workpiece the tolerance admits."""
-    settings = TrialSettings(contact_filter_hz=2000.0, stiffness_tolerance=0.25)
+    settings = TrialSettings(
+        contact_filter_hz=2000.0, compression_filter_hz=2000.0, stiffness_tolerance=0.25
+    )
     life = TrialLifecycle(1, RATE, settings)
     life.arm(np.array([0]), np.array([0.2]), homed=True, stiffness_npm=np.array([10000.0]))
     for _ in range(3):  # depth 5.0 mm after 2 mm of compression; at k 12500 it would be 5.4
