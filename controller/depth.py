@@ -15,7 +15,8 @@ Per cycle and row (a real robot has no hole to look at):
                                             the workpiece, k_reg its registered contact
                                             stiffness, F_p the contact force low-passed
                                             further (`compression_hz`: the cutting force
-                                            fluctuates without the bit moving); unregistered
+                                            fluctuates without the bit moving), or F_c when
+                                            larger (a rising force); unregistered
                                             (k_reg = inf): no compensation, depth >= hole.
 
 Values are (B,) arrays (VECTOR) or one row's scalars (SCALAR); see controller.xp.
@@ -86,7 +87,8 @@ class DepthEstimator:
         raw = xp.where(xp.isfinite(raw), raw, self.force_n)
         self.force_n = self.force_n + self._k * (raw - self.force_n)
         self.press_force_n = self.press_force_n + self._kp * (self.force_n - self.press_force_n)
-        press = xp.maximum(self.press_force_n, 0.0) * self.compliance_mpn
+        # The slow estimate's lag must not hide a rising force (an impact): the larger one.
+        press = xp.maximum(xp.maximum(self.press_force_n, self.force_n), 0.0) * self.compliance_mpn
         self.press_m = press
         # NaN surfaces compare False: a surface not yet known can be found this cycle.
         unknown = xp.invert(self.surface_m == self.surface_m)

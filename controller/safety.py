@@ -45,7 +45,7 @@ class SafetyLimits:
     x_min_m: float = -0.05
     x_max_m: float = 0.45
     passivity_tolerance_j: float = 0.05
-    depth_wall_per_s: float = 100.0  # beyond the depth limit: back out at this x the excess
+    depth_wall_per_s: float = 200.0  # beyond the depth limit: back out at this x the excess
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -41,7 +41,7 @@ class TrialSettings:
     drill_kg: float = 1.0  # mass between the two force sensors (station)
     contact_filter_hz: float = 10.0  # low-pass of the contact force estimate
     compression_filter_hz: float = 2.0  # ... and of the force the compression is taken from
-    stiffness_tolerance: float = 0.25  # the depth limit assumes k_e up to k_reg (1 + this)
+    stiffness_tolerance: float = 0.35  # the depth limit assumes k_e up to k_reg (1 + this)
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -198,7 +198,7 @@ def test_limits_are_validated(kwargs: dict[str, float], field: str) -> None:
         (0.01, -0.0001, 0.01, False),  # short of the limit: free
         (0.01, 0.0, 0.0, True),  # at the limit: nothing further in
         (-0.02, 0.0, -0.02, True),  # pulling out stays free
-        (0.01, 0.0002, -0.02, True),  # past it: backed out, 100 /s x 0.2 mm
+        (0.01, 0.0002, -0.04, True),  # past it: backed out, 200 /s x 0.2 mm
         (-0.05, 0.0002, -0.05, True),  # already pulling out faster than the wall asks
         (0.01, 0.01, -0.3, True),  # far past: backed out at no more than v_max
     ],

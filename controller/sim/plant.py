@@ -89,6 +89,9 @@ MOTOR_NOISE_HZ = 2.5  # bandwidth of the force noise of a pushing arm
 CUT_NOISE_HZ = 10.0  # bandwidth of the cutting-force fluctuation (chip load, plies, grain)
 VOLUNTARY_POSITION_GAIN = 0.6  # 1/s: voluntary position tracking = this x velocity tracking
 MAX_VISUOMOTOR_DELAY_S = 0.3  # longest delay the plant's history keeps
+FF_ADAPT_PER_S = 3.0  # within a movement: relative change of the expected damping per s
+FF_RANGE = (0.3, 3.0)  # ... bounded to this range around the trial's starting expectation
+FF_ADAPT_MIN_MPS = 0.01  # ... only while the intended speed is above this
 
 
 @dataclass(frozen=True)
@@ -199,6 +202,7 @@ class Plant:
         self._delay = np.array(delays, dtype=np.int64)
         self._x_hist = np.zeros((n, self._hist_len))
         self._v_hist = np.zeros((n, self._hist_len))
+        self._vdes_hist = np.zeros((n, self._hist_len))
         self._hist_i = 0
         self._rows = np.arange(n)
         self.tremor_n = _col([q.tremor_n for q in p])
@@ -236,7 +240,8 @@ class Plant:
         self.react_retract = _col([q.react_retract_s for q in it])
         self.retract_m = _col([q.retract_m for q in it])
         self.retract_s = _col([q.retract_s for q in it])
-        self.ff = _col([q.ff_nspm for q in it])
+        self.ff = _col([q.ff_nspm for q in it])  # expected damping, adapting within the trial
+        self._ff_lo, self._ff_hi = self.ff * FF_RANGE[0], self.ff * FF_RANGE[1]
         self.ff_kg = _col([q.ff_kg for q in p])
         self.track = _col([q.track_nspm for q in p])
         # Randomness: one generator per row, drawn in blocks of one second.
@@ -435,15 +440,26 @@ class Plant:
         keener = PUSH_CREEP_NPS * np.maximum(t - self.push_rise, 0.0)
         push = self._push_from + (self.push_n - self._push_from) * rise + keener
         release = self._retracting * np.maximum(1.0 - t / 0.25, 0.0)
+        seen = (self._hist_i - self._delay) % self._hist_len
+        x_seen = self._x_hist[self._rows, seen]
+        v_seen = self._v_hist[self._rows, seen]
+        # Within a movement the person re-scales the expected damping by the speed error seen
+        # (too fast: push less), as people adapt their feed-forward within a reach; the motion
+        # seen is compared with what was intended when it happened (one delay ago).
+        v_meant = self._vdes_hist[self._rows, seen]
+        intended = np.abs(v_meant)
+        adapting = self._voluntary & (intended > FF_ADAPT_MIN_MPS)
+        if adapting.any():
+            err = np.where(adapting, (v_meant - v_seen) / np.maximum(intended, 1e-9), 0.0)
+            err *= np.sign(v_meant)
+            gain = np.exp(FF_ADAPT_PER_S * self.dt_loop * np.clip(err, -1.0, 1.0))
+            self.ff = np.minimum(np.maximum(self.ff * gain, self._ff_lo), self._ff_hi)
         carry = self.ff * self.v_des + self.ff_kg * self.a_des
         ff = np.where(pushing, push, carry + release * self.push_n + self._resting * self.rest_n)
         # The arm's own impedance acts at once (stiffer while pushing); the voluntary
         # correction acts on the motion seen one visuomotor delay ago.
         damping = np.where(pushing, self.b_push, self.b_h)
         stiffness = np.where(pushing, self.k_push, self.k_h)
-        seen = (self._hist_i - self._delay) % self._hist_len
-        x_seen = self._x_hist[self._rows, seen]
-        v_seen = self._v_hist[self._rows, seen]
         track = self._voluntary * self.track
         arm = (
             ff
@@ -478,6 +494,7 @@ class Plant:
         self._hist_i = (self._hist_i + 1) % self._hist_len
         self._x_hist[:, self._hist_i] = self.x
         self._v_hist[:, self._hist_i] = self.v
+        self._vdes_hist[:, self._hist_i] = self.v_des
         self._participant(phase)
         a_bw, decay = rob.bandwidth_rad_s, self._decay
         mod = 1.0 + 0.3 * z[:, 4]
