@@ -1,7 +1,7 @@
 """How the simulated plant compares with the paper: its Contact-phase stability threshold by
 analysis (on the plant's own parameters) and by simulation, and the calibration targets.
 
-    phrilab stability --plant plywood --alpha 1 --json
+    phrilab stability --plant cardboard --alpha 1 --json
 """
 
 from __future__ import annotations

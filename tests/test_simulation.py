@@ -353,3 +353,134 @@ def test_a_scene_placed_with_the_bit_in_the_material_stands_in_its_hole() -> Non
         plant.advance(np.array([-0.01]), np.array([PHASE.HOMING], dtype=np.int8))
         assert plant.f_env[0] == 0.0  # backing out of its own hole: nothing pushes
     assert plant.x[0] < 0.22
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "value"),
+    [
+        ("sensor_noise_scale=3", "sensor_noise_scale", 3.0),
+        ("bias_drift_scale=3,robot_bandwidth_scale=0.5", "robot_bandwidth_scale", 0.5),
+        ("motor_whole_trial=false", "motor_whole_trial", False),
+        ("register_stiffness=0", "register_stiffness", False),
+        (" ff_learning_rate = 0 ", "ff_learning_rate", 0.0),
+    ],
+)
+def test_world_options_parse(text: str, field: str, value: object) -> None:
+    from analysis.study import parse_world
+
+    assert getattr(parse_world(text), field) == value
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("noise=3", "KEY one of"),
+        ("sensor_noise_scale", "KEY=VALUE"),
+        ("sensor_noise_scale=loud", "sensor_noise_scale must be a number"),
+        ("sensor_noise_scale=0", "sensor_noise_scale must be > 0"),
+        ("motor_whole_trial=maybe", "motor_whole_trial must be true or false"),
+        ("ff_learning_rate=2", "ff_learning_rate must be 0-1"),
+    ],
+)
+def test_world_options_bad_input(text: str, message: str) -> None:
+    from analysis.study import parse_world
+
+    with pytest.raises(InputError, match=message):
+        parse_world(text)
+
+
+def test_world_options_reach_the_plant() -> None:
+    from analysis.study import WorldSpec
+
+    base = WorldSpec().plant_config(500.0)
+    shifted = WorldSpec(
+        sensor_noise_scale=3, bias_drift_scale=3, robot_bandwidth_scale=0.5, motor_whole_trial=False
+    ).plant_config(500.0)
+    assert shifted.sensors.noise_n == 3 * base.sensors.noise_n
+    assert shifted.sensors.drift_sd_nps == 3 * base.sensors.drift_sd_nps
+    assert shifted.robot.bandwidth_rad_s == 0.5 * base.robot.bandwidth_rad_s
+    assert base.drill.motor_whole_trial and not shifted.drill.motor_whole_trial
+
+
+def test_expected_damping_adapts_to_what_was_felt_in_order() -> None:
+    """An exponential average over the person's earlier trials, in their order, from the
+    conditions alone (so a study stays batch-parallel)."""
+    from controller.sim.participant import expected_damping
+
+    assert expected_damping(200.0, [400.0, 400.0, 200.0], 0.5) == [200.0, 300.0, 350.0]
+    plan = plan_study(preset("paper-testing", participants=2, seed=3))
+    felt = {"C1": 400.0, "C2": 200.0, "C3": 200.0}
+    for person in plan.participants:
+        mine = [t for t in plan.trials if t.participant == person.code]
+        want = expected_damping(person.ff_nspm, [felt[t.condition] for t in mine])
+        assert [t.expected_damping_nspm for t in mine] == want
+    k_reg = [t.registered_stiffness_npm for t in plan.trials]
+    k_e = plan.material.k_e_npm
+    assert len(set(k_reg)) == len(k_reg) and all(0.6 * k_e < k < 1.6 * k_e for k in k_reg)
+
+
+def test_the_motor_runs_in_idle_unless_switched_off() -> None:
+    """Spindle vibration at the interaction sensor before anyone touches the handle."""
+    from controller.sim.participant import FAST, draw_trial
+    from controller.sim.plant import DrillModel, Plant, PlantConfig, Scene, SensorModel
+
+    quiet = SensorModel(noise_n=0.0, tare_residue_sd_n=0.0, drift_sd_nps=0.0, quantum_n=1e-6)
+    spread = {}
+    for on in (True, False):
+        scene = Scene(
+            FAST,
+            draw_trial(FAST, np.random.default_rng(1)),
+            PRESETS["cardboard"],
+            4500.0,
+            0.2,
+            seed=2,
+        )
+        cfg = PlantConfig(rate_hz=500.0, sensors=quiet, drill=DrillModel(motor_whole_trial=on))
+        plant = Plant([scene], cfg)
+        f = []
+        for _ in range(50):  # 0.1 s: still waiting for START
+            f.append(float(plant.measure()["f_int_n"][0]))
+            plant.advance(np.array([0.0]), np.array([PHASE.NONE], dtype=np.int8))
+        spread[on] = float(np.std(f))
+    assert spread[True] > 0.1 and spread[False] < 1e-6
+
+
+def test_bias_drifts_during_a_trial() -> None:
+    from controller.sim.participant import FAST, draw_trial
+    from controller.sim.plant import Plant, PlantConfig, Scene, SensorModel
+
+    drift = SensorModel(noise_n=0.0, drift_sd_nps=0.05, tare_residue_sd_n=0.1)
+    scene = Scene(
+        FAST, draw_trial(FAST, np.random.default_rng(1)), PRESETS["cardboard"], 4500.0, 0.2, seed=7
+    )
+    plant = Plant([scene], PlantConfig(rate_hz=500.0, sensors=drift))
+    start = plant.bias_h[0]
+    for _ in range(1000):
+        plant.advance(np.array([0.0]), np.array([PHASE.NONE], dtype=np.int8))
+    assert plant.bias_h[0] != start  # 2 s later the bias has moved, linearly
+    assert (plant.bias_h[0] - start) == pytest.approx(2.0 * plant._drift_h[0] * 500.0, rel=1e-6)
+
+
+def test_hesitant_population_is_drawn_from_its_own_distributions() -> None:
+    a = plan_study(preset("paper-testing", participants=6, population="hesitant"))
+    assert all(p.react_start_s >= 1.0 and p.rest_p >= 0.7 for p in a.participants)
+    with pytest.raises(InputError, match="unknown population 'calm'"):
+        preset("paper-testing", population="calm")
+
+
+@pytest.mark.parametrize(
+    ("f_h", "f_int", "label"),
+    [
+        (0.0, 0.0, 0),  # nothing: Idle
+        (1.0, 1.0, 1),  # a steady grip: Driving by |F_h|
+        (20.0, 5.0, 2),  # the forces part ways: Contact
+    ],
+)
+def test_the_audits_three_threshold_rule(f_h: float, f_int: float, label: int) -> None:
+    from benchmarks.cues import rule_labels
+
+    n = 200
+    out = rule_labels(np.full(n, f_h), np.full(n, f_int))
+    assert out[-1] == label
+    wobble = 0.3 * np.sin(np.arange(n) * 2 * np.pi * 10 / 500)  # 10 Hz tremor, 0.21 N std
+    assert rule_labels(wobble, wobble)[-1] == 1  # the spread term alone says Driving

@@ -3,7 +3,8 @@
     phrilab stability --m 50 --alpha 0.85 --robot-bandwidth 60 --robot-delay 0.01 \\
         --human 2,20,300 --env 0,12000 --json
     phrilab stability --map stability_map.png --map-b 0,800 --map-m 5,100
-    phrilab stability --plant plywood --alpha 1 --json    # the simulated plant's own loop
+    phrilab stability --plant cardboard --alpha 1 --json  # the simulated plant's own loop
+    phrilab stability --plant plywood --alpha 1 --json    # ... on the training workpiece
 
 The defaults are the values above. The IOAC (alpha = 1) b* is printed alongside for comparison.
 """
