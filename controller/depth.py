@@ -60,6 +60,7 @@ class DepthEstimator:
         self.press_force_n: Value = xp.full(batch, 0.0)  # F_p, N
         self.force_n: Value = xp.full(batch, 0.0)  # F_c, N
         self.surface_m: Value = xp.full(batch, np.nan)  # NaN until registered or found
+        self.known: Value = xp.full(batch, False, bool)  # the surface is known
         self.compliance_mpn: Value = xp.full(batch, 0.0)  # 1 / k_reg, 0 = unregistered
         self.depth_m: Value = xp.full(batch, 0.0)
         self.press_m: Value = xp.full(batch, 0.0)  # the compression compensated, m
@@ -71,6 +72,7 @@ class DepthEstimator:
         put = self.xp.put
         registered = math.isfinite(stiffness_npm) and stiffness_npm > 0
         self.surface_m = put(self.surface_m, row, float(surface_m))
+        self.known = put(self.known, row, math.isfinite(surface_m))
         compliance = 1.0 / stiffness_npm if registered else 0.0
         self.compliance_mpn = put(self.compliance_mpn, row, compliance)
         self.force_n = put(self.force_n, row, 0.0)
@@ -81,22 +83,25 @@ class DepthEstimator:
         """This cycle's depth (B,) in m (0 where the surface is not known yet)."""
         xp = self.xp
         accel = (v - self._v_prev) * self.rate_hz
-        self._v_prev = xp.where(xp.isfinite(v), v, self._v_prev)
+        self._v_prev = v
         raw = f_h - f_int - self.drill_kg * accel
         # A non-finite sample (a safe stop follows) must not poison the filter for the trial.
-        raw = xp.where(xp.isfinite(raw), raw, self.force_n)
+        finite = xp.isfinite(raw) & xp.isfinite(x)
+        all_finite = xp.all(finite)
+        if not all_finite:
+            raw = xp.where(finite, raw, self.force_n)
         self.force_n = self.force_n + self._k * (raw - self.force_n)
         self.press_force_n = self.press_force_n + self._kp * (self.force_n - self.press_force_n)
         # The slow estimate's lag must not hide a rising force (an impact): the larger one.
         press = xp.maximum(xp.maximum(self.press_force_n, self.force_n), 0.0) * self.compliance_mpn
         self.press_m = press
-        # NaN surfaces compare False: a surface not yet known can be found this cycle.
-        unknown = xp.invert(self.surface_m == self.surface_m)
-        found = unknown & (self.force_n > self.contact_force_n) & (v >= 0.0)
+        found = xp.invert(self.known) & (self.force_n > self.contact_force_n) & (v >= 0.0)
         if xp.any(found):
             at = x - xp.maximum(self.force_n, 0.0) * self.compliance_mpn - v * self._lag_s
             self.surface_m = xp.where(found, at, self.surface_m)
+            self.known = self.known | found
         depth = xp.maximum(x - self.surface_m - press, 0.0)
-        depth = xp.where(xp.isfinite(depth), depth, self.depth_m)
-        self.depth_m = xp.where(self.surface_m == self.surface_m, depth, 0.0)
+        if not all_finite:
+            depth = xp.where(finite, depth, self.depth_m)
+        self.depth_m = xp.where(self.known, depth, 0.0)
         return self.depth_m

@@ -200,9 +200,7 @@ class Plant:
         if any(not 0 <= d < self._hist_len for d in delays):
             raise ValueError(f"visuomotor delay must be 0-{MAX_VISUOMOTOR_DELAY_S} s")
         self._delay = np.array(delays, dtype=np.int64)
-        self._x_hist = np.zeros((n, self._hist_len))
-        self._v_hist = np.zeros((n, self._hist_len))
-        self._vdes_hist = np.zeros((n, self._hist_len))
+        self._hist = np.zeros((n, self._hist_len, 3))  # x, v, v_des as seen, per cycle
         self._hist_i = 0
         self._rows = np.arange(n)
         self.tremor_n = _col([q.tremor_n for q in p])
@@ -441,18 +439,17 @@ class Plant:
         push = self._push_from + (self.push_n - self._push_from) * rise + keener
         release = self._retracting * np.maximum(1.0 - t / 0.25, 0.0)
         seen = (self._hist_i - self._delay) % self._hist_len
-        x_seen = self._x_hist[self._rows, seen]
-        v_seen = self._v_hist[self._rows, seen]
+        past = self._hist[self._rows, seen]
+        x_seen, v_seen, v_meant = past[:, 0], past[:, 1], past[:, 2]
         # Within a movement the person re-scales the expected damping by the speed error seen
         # (too fast: push less), as people adapt their feed-forward within a reach; the motion
         # seen is compared with what was intended when it happened (one delay ago).
-        v_meant = self._vdes_hist[self._rows, seen]
         intended = np.abs(v_meant)
         adapting = self._voluntary & (intended > FF_ADAPT_MIN_MPS)
         if adapting.any():
             err = np.where(adapting, (v_meant - v_seen) / np.maximum(intended, 1e-9), 0.0)
             err *= np.sign(v_meant)
-            gain = np.exp(FF_ADAPT_PER_S * self.dt_loop * np.clip(err, -1.0, 1.0))
+            gain = 1.0 + (FF_ADAPT_PER_S * self.dt_loop) * np.clip(err, -1.0, 1.0)
             self.ff = np.minimum(np.maximum(self.ff * gain, self._ff_lo), self._ff_hi)
         carry = self.ff * self.v_des + self.ff_kg * self.a_des
         ff = np.where(pushing, push, carry + release * self.push_n + self._resting * self.rest_n)
@@ -492,9 +489,8 @@ class Plant:
         self._k += 1
         # What the participant sees of the motion: this cycle's start, kept for the delay.
         self._hist_i = (self._hist_i + 1) % self._hist_len
-        self._x_hist[:, self._hist_i] = self.x
-        self._v_hist[:, self._hist_i] = self.v
-        self._vdes_hist[:, self._hist_i] = self.v_des
+        now = self._hist[:, self._hist_i]
+        now[:, 0], now[:, 1], now[:, 2] = self.x, self.v, self.v_des
         self._participant(phase)
         a_bw, decay = rob.bandwidth_rad_s, self._decay
         mod = 1.0 + 0.3 * z[:, 4]
