@@ -6,7 +6,9 @@ ground truth of a testing study, and the oracle-label effects (C2/C3 vs C1), per
 
 The rule (docs/reviews, issue 12): Contact if the 30 ms mean of F_h - F_int > 2 N; Driving if
 the 30 ms mean of |F_h| > 0.6 N or the 120 ms standard deviation of F_h > 0.1 N; else Idle
-(trailing windows, causal). Its accuracy is the share of samples where it equals the truth.
+(trailing windows, causal). Its accuracy is the share of samples where it equals the truth,
+over the classifier's evaluation span (docs/classifier.md: from the start to RETRACT, the
+first sample whose phase is TARGET).
 It uses only `analysis.study.preset/simulate_study/summarize`, so the same script measures
 an older checkout's world.
 """
@@ -20,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from analysis.study import preset, simulate_study, summarize
+from controller.wire import PHASE
 
 RATE_HZ = 500.0
 
@@ -47,6 +50,8 @@ def rule_accuracy(result: Any) -> dict[str, dict[str, float]]:
     hits: dict[str, np.ndarray] = {}
     for trial, run in zip(result.plan.trials, result.runs, strict=True):
         rec = run.records
+        stop = np.flatnonzero(rec["phase"] >= PHASE.TARGET)
+        rec = rec[: stop[0]] if stop.size else rec
         truth = rec["truth"].astype(int)
         pred = rule_labels(rec["f_h_n"].astype(float), rec["f_int_n"].astype(float))
         conf = hits.setdefault(trial.condition, np.zeros((3, 3)))
