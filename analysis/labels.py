@@ -5,8 +5,9 @@ The paper's labelling rule (Sec. 2.5), made robust and reproducible:
 - Driving starts the first time the human force F_h leaves its resting level: the envelope
   |F_h - rest| (centred moving average over `envelope_s`) stays above `driving_high_n` for
   `sustain_s`; the onset is the last sample before that where the envelope was still below
-  `driving_low_n` (the force had not yet risen). `rest` is the median of F_h over the first
-  `rest_s` of the recording (a trial starts Idle, with the hand off the handle); a sensor
+  `driving_low_n` (the force had not yet risen above a resting hand's). `rest` is the median of
+  F_h over the first `rest_s` of the recording (a trial starts Idle, with the hand off the
+  handle); a sensor
   noisier than that raises the thresholds (low >= 1.2 x the resting envelope's peak, high >=
   2 x low).
 - Contact starts when the human and interaction forces part ways: the separation
@@ -39,8 +40,8 @@ class OnsetConfig:
 
     rest_s: float = 0.3
     envelope_s: float = 0.04
-    driving_high_n: float = 0.25
-    driving_low_n: float = 0.12
+    driving_high_n: float = 2.5  # above a resting hand's force and tremor (docs/simulation.md)
+    driving_low_n: float = 2.0  # the simulation's truth threshold for intentional force
     separation_s: float = 0.03
     contact_high_n: float = 2.5
     contact_low_n: float = 0.8

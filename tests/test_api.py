@@ -309,7 +309,8 @@ def test_protocol_preview_matches_the_order_a_session_gets_and_then_locks(
 
 def test_conditions_library_and_validation(app_client: Any) -> None:
     listed = app_client.get("/api/conditions").json()
-    assert [c["name"] for c in listed["data"]] == ["C1", "C2", "C3", "T1", "T2", "T3"]
+    names = [c["name"] for c in listed["data"]]
+    assert names == ["C1", "C2", "C3", "F200", "FO200", "T1", "T2", "T3"]
     assert app_client.get("/api/conditions/C2").json()["b"]["driving"] == 200.0
     assert app_client.get("/api/conditions/Z").status_code == 404
     ok = app_client.post(

@@ -52,7 +52,7 @@ def scene(
 def test_synthetic_onsets_are_found_where_they_are() -> None:
     d, c = onset_indices(*scene())
     assert d is not None and c is not None
-    assert 795 <= d <= 805  # the ramp reaches 0.12 N after 1.5 samples; smoothing +-10
+    assert 820 <= d <= 830  # the ramp (8 N in 100 samples) crosses the 2 N threshold at 825
     assert 1995 <= c <= 2005
 
 
@@ -111,8 +111,8 @@ def test_onset_errors_on_simulated_trials_are_small(
     err = report["errors_ms"]
     assert isinstance(err, dict)
     assert err["driving"]["missed"] == 0 and err["contact"]["missed"] == 0
-    # A clean grasp: the force shows within about 0.2 s of the touch; contact within 20 ms.
-    assert -30 <= err["driving"]["median"] <= 200 and err["driving"]["abs_max"] <= 300
+    # Driving: the intentional force's crossing of 2 N (the truth) within a few cycles.
+    assert abs(err["driving"]["median"]) <= 30 and err["driving"]["abs_max"] <= 60
     assert abs(err["contact"]["median"]) <= 10 and err["contact"]["abs_max"] <= 30
     key, rec = trials[0]
     got = suggest_onsets(rec)
