@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from controller.xp import VECTOR, Namespace, Value
+from controller.xp import VECTOR, Mask, Namespace, Value
 
 
 class DepthEstimator:
@@ -60,7 +60,7 @@ class DepthEstimator:
         self.press_force_n: Value = xp.full(batch, 0.0)  # F_p, N
         self.force_n: Value = xp.full(batch, 0.0)  # F_c, N
         self.surface_m: Value = xp.full(batch, np.nan)  # NaN until registered or found
-        self.known: Value = xp.full(batch, False, bool)  # the surface is known
+        self.known: Mask = xp.full(batch, False, bool)  # the surface is known
         self.compliance_mpn: Value = xp.full(batch, 0.0)  # 1 / k_reg, 0 = unregistered
         self.depth_m: Value = xp.full(batch, 0.0)
         self.press_m: Value = xp.full(batch, 0.0)  # the compression compensated, m

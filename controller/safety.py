@@ -25,7 +25,7 @@ import numpy as np
 
 from controller.errors import InputError
 from controller.wire import STOPPING_FLAGS, SafetyFlag
-from controller.xp import VECTOR, Namespace, Value
+from controller.xp import VECTOR, Bits, Mask, Namespace, Value
 
 _STOP = int(STOPPING_FLAGS)
 _VELOCITY = int(SafetyFlag.VELOCITY_LIMIT)
@@ -79,8 +79,8 @@ class Safety:
         self.limits = limits or SafetyLimits()
         self.dt = 1.0 / rate_hz
         self.batch = batch
-        self.latched: Value = xp.full(batch, 0, np.uint32)  # latched stop reasons
-        self.flags: Value = xp.full(batch, 0, np.uint32)
+        self.latched: Bits = xp.full(batch, 0, np.uint32)  # latched stop reasons (SafetyFlag)
+        self.flags: Bits = xp.full(batch, 0, np.uint32)  # this cycle's SafetyFlag bits
         self.v_ref: Value = xp.full(batch, 0.0)
         self.energy_j: Value = xp.full(batch, 0.0)
         self.reasons: list[str] = ["" for _ in range(batch)]
@@ -133,7 +133,7 @@ class Safety:
         vmax = lim.v_max_mps
         clamped = xp.abs(cmd) > vmax
         cmd = xp.minimum(xp.maximum(cmd, -vmax), vmax)
-        deep: Value = False
+        deep: Mask = False
         if depth_excess_m is not None:
             deep = depth_excess_m >= 0.0
             if xp.any(deep):

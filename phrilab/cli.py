@@ -26,6 +26,7 @@ VERBS: dict[str, str] = {
     "stability": "critical damping and stability map of the Contact phase",
     "metrics": "the paper's metrics for one trial",
     "simulate": "simulate a whole study (participants x conditions x repetitions)",
+    "analyze": "a study's statistics, figures and report (simulated, database or export)",
     "conditions": "list or validate admittance conditions",
     "train": "train the subtask classifier",
     "evaluate": "evaluate a classifier model on trials",
@@ -34,6 +35,7 @@ VERBS: dict[str, str] = {
     "export": "export the trial database (sqlite, csv or parquet)",
     "import": "import a simulated study into the trial database",
     "bench": "benchmarks (loop, stream, sim, infer, step, ...)",
+    "gen-ui": "generate the browser's constants (ui/generated/wire.js) from the Python ones",
 }
 
 

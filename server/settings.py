@@ -16,9 +16,12 @@ from typing import Any
 from pydantic import SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from controller.config import SUPPORTED_RATES_HZ
+from controller.drivers.registry import robot_kind
+from controller.endpoints import parse_endpoint
 from controller.errors import InputError
 
-RATES_HZ = (500, 1000)
+RATES_HZ = SUPPORTED_RATES_HZ
 """Loop rates the controller supports (paper: 500 Hz; designed for 1 kHz)."""
 
 DATABASE_FILE = "phrilab.db"
@@ -28,7 +31,6 @@ NETFT_DEFAULT_PORT = 49152
 """ATI Net F/T RDT port (UDP)."""
 
 _HOST = r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?)"
-_ROBOT_RE = re.compile(rf"^udp://{_HOST}:(?P<port>[0-9]{{1,5}})$")
 _NETFT_RE = re.compile(rf"^netft://{_HOST}(:(?P<port>[0-9]{{1,5}}))?$")
 
 
@@ -36,20 +38,6 @@ def _port_in_range(port: int, what: str) -> int:
     if not 1 <= port <= 65535:
         raise ValueError(f"{what} {port} is outside 1..65535")
     return port
-
-
-def parse_endpoint(url: str) -> tuple[str, int]:
-    """(host, port) of a `udp://HOST:PORT` or `netft://HOST[:PORT]` URL; brackets of an IPv6
-    host are removed. Raises ValueError naming the URL."""
-    for pattern, default_port in ((_ROBOT_RE, None), (_NETFT_RE, NETFT_DEFAULT_PORT)):
-        match = pattern.match(url)
-        if match is None:
-            continue
-        raw_port = match.group("port")
-        port = int(raw_port) if raw_port is not None else default_port
-        assert port is not None
-        return match.group("host").strip("[]"), _port_in_range(port, f"port of {url!r}")
-    raise ValueError(f"{url!r} is not of the form udp://HOST:PORT or netft://HOST[:PORT]")
 
 
 class Settings(BaseSettings):
@@ -79,7 +67,8 @@ class Settings(BaseSettings):
     """Port of the live view (viser)."""
 
     robot: str = "sim"
-    """`sim` (in-process plant) or `udp://HOST:PORT` (a UDP robot peer)."""
+    """`sim` (in-process plant), `udp://HOST:PORT` (a UDP robot peer) or `franka://HOST`
+    (a Franka arm through libfranka, docs/robots.md)."""
 
     sensors: str = "sim"
     """`sim`, or one or two comma-separated `netft://HOST[:PORT]` URLs (F_int first, then F_h)."""
@@ -109,10 +98,10 @@ class Settings(BaseSettings):
     @classmethod
     def _robot_valid(cls, robot: str) -> str:
         robot = robot.strip()
-        if robot != "sim" and _ROBOT_RE.match(robot) is None:
-            raise ValueError(f"robot must be 'sim' or udp://HOST:PORT, not {robot!r}")
-        if robot != "sim":
-            parse_endpoint(robot)
+        try:
+            robot_kind(robot)  # the controller's driver registry: one definition of a robot URL
+        except InputError as exc:
+            raise ValueError(str(exc)) from None
         return robot
 
     @field_validator("sensors")
@@ -152,8 +141,8 @@ class Settings(BaseSettings):
 
     @property
     def robot_endpoint(self) -> tuple[str, int] | None:
-        """(host, port) of the UDP robot peer; None for the simulation."""
-        return None if self.robot == "sim" else parse_endpoint(self.robot)
+        """(host, port) of the UDP robot peer; None for the simulation and a Franka robot."""
+        return None if not self.robot.startswith("udp://") else parse_endpoint(self.robot)
 
     @property
     def sensor_endpoints(self) -> list[tuple[str, int]]:

@@ -5,6 +5,7 @@ is wrong, with nothing half-written."""
 
 from __future__ import annotations
 
+import re
 import warnings
 from collections.abc import Iterator
 from datetime import UTC, datetime
@@ -29,8 +30,9 @@ def app_client(engine: Any, db_url: str, tmp_path: Path) -> Iterator[Any]:
         warnings.simplefilter("ignore")
         from fastapi.testclient import TestClient
 
-    from server.app import ServerOptions, create_app
+    from server.app import create_app
     from server.settings import get_settings
+    from server.station import ServerOptions
 
     settings = get_settings(
         data_dir=tmp_path / "data",
@@ -128,6 +130,19 @@ def test_public_pages_need_no_token_and_show_nothing_personal(app_client: Any) -
         first = ws.receive_json()
     assert first["type"] == "prompt" and first["screen"] == "waiting"
     assert "SECRET-CODE-42" not in str(first)
+
+
+def test_the_console_loads_its_plot_library_from_the_station(app_client: Any) -> None:
+    index = app_client.get("/").text
+    assert not re.search(r"""(src|href)=["']?(https?:)?//""", index)  # nothing from outside
+    assert '<script src="/ui/vendor/uplot/uPlot.iife.min.js">' in index
+    vendor = Path(__file__).resolve().parent.parent / "ui" / "vendor" / "uplot"
+    version = (vendor / "VERSION").read_text().strip()
+    served = app_client.get("/ui/vendor/uplot/uPlot.iife.min.js")
+    assert served.status_code == 200 and "javascript" in served.headers["content-type"]
+    assert served.text.startswith(f"/*! https://github.com/leeoniya/uPlot (v{version}) */")
+    assert app_client.get("/ui/vendor/uplot/uPlot.min.css").status_code == 200
+    assert f"**{version}**" in (vendor / "README.md").read_text()
 
 
 # ---------------------------------------------------------------------------- participants
@@ -320,6 +335,34 @@ def test_conditions_library_and_validation(app_client: Any) -> None:
     assert ok.status_code == 200 and ok.json()["alpha"] == 0.9
     bad = app_client.post("/api/conditions/validate", json={"name": "n", "controller": "pid"})
     assert bad.status_code == 422 and "controller" in bad.json()["detail"]
+
+
+def test_condition_responses_are_the_stored_snapshots_exactly(app_client: Any) -> None:
+    from controller.conditions import library
+
+    listed = app_client.get("/api/conditions").json()
+    assert listed["data"] == [c.to_dict() for c in library().values()]  # no added null keys
+    assert app_client.get("/api/conditions/T2").json() == library()["T2"].to_dict()
+    schemas = app_client.get("/openapi.json").json()["components"]["schemas"]
+    assert {"ConditionSnapshot", "ConditionSpec", "ModelPublic", "ModelsPublic"} <= set(schemas)
+    spec = schemas["ConditionSpec"]["properties"]
+    assert spec["controller"]["enum"] == ["ioac", "foac"]
+    unknown = app_client.post(
+        "/api/conditions/validate",
+        json={"name": "n", "controller": "foac", "m": 50, "b": 300, "stiffness": 3},
+    )
+    assert unknown.status_code == 422 and "stiffness" in unknown.json()["detail"]
+
+
+def test_metrics_live_with_the_trials_and_keep_their_path(app_client: Any) -> None:
+    paths = app_client.get("/openapi.json").json()["paths"]
+    assert paths["/api/trials/{trial_id}/metrics"]["get"]["tags"] == ["trials"]
+    missing = app_client.get("/api/trials/999/metrics")
+    assert missing.status_code == 404 and missing.json()["detail"] == "no trial with id 999"
+    assert app_client.post("/api/trials/999/metrics").status_code == 405
+    assert (
+        app_client.get("/api/trials/999/metrics", headers={"Authorization": ""}).status_code == 401
+    )
 
 
 # ---------------------------------------------------------------------------- sessions
@@ -537,7 +580,7 @@ def _next(ws: Any, kind: str, where: Any = None, limit: int = 200) -> dict[str, 
 
 
 def test_json_safe_turns_non_finite_numbers_into_null() -> None:
-    from server.app import json_safe
+    from server.messages import json_safe
 
     doc = {"a": float("nan"), "b": [1.5, float("inf"), {"c": -float("inf")}], "d": "x", "e": 2}
     assert json_safe(doc) == {"a": None, "b": [1.5, None, {"c": None}], "d": "x", "e": 2}

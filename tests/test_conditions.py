@@ -48,11 +48,11 @@ def test_library_holds_the_papers_conditions() -> None:
     assert lib["C2"].ramp == lib["C3"].ramp == "linear"  # the paper's linear change
 
 
-def test_stable_and_initial_settings() -> None:
+def test_initial_settings() -> None:
     lib = library()
-    assert lib["C3"].stable == (50, 400, 0.85) and lib["C3"].initial == (50, 300, 1.0)
-    assert lib["T3"].stable == (30, 2250, 1.0) and lib["T3"].initial == (69, 711, 1.0)
-    assert lib["C1"].stable == lib["C1"].initial == (50, 400, 1.0)
+    assert lib["C3"].initial == (50, 300, 1.0)
+    assert lib["T3"].initial == (69, 711, 1.0)
+    assert lib["C1"].initial == (50, 400, 1.0)
 
 
 @pytest.mark.parametrize("name", sorted(PAPER))
@@ -248,3 +248,10 @@ def test_cli_check(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1
     assert err[0].startswith("phrilab conditions: error:") and ".m: m must be > 0" in err[0]
+
+
+def test_in_contact_is_the_drilling_setting_of_every_schedule() -> None:
+    lib = library()
+    assert lib["C1"].in_contact == (50.0, 400.0, 1.0)  # fixed
+    assert lib["C3"].in_contact == (50.0, 400.0, 0.85)  # subtask: the Contact column
+    assert lib["T2"].in_contact == (69.0, 711.0, 0.85)  # distance: at the surface

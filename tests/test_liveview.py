@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -28,6 +29,7 @@ from server.liveview import (
     BIN_S,
     CHANNELS,
     COLUMN,
+    FORCE_COLORS,
     MAX_BINS,
     PLOTS,
     LiveView,
@@ -239,6 +241,17 @@ def test_columns_are_in_display_units_and_the_target_only_during_a_trial() -> No
     assert all(ch in COLUMN for spec in PLOTS for ch in spec.channels)
 
 
+def test_forces_are_drawn_in_the_consoles_colours() -> None:
+    plot_js = (Path(__file__).resolve().parent.parent / "ui" / "console-plot.js").read_text()
+    found = re.search(
+        r"SIGNAL_COLORS = \{ f_h_n: \"(#[0-9a-f]{6})\", f_int_n: \"(#[0-9a-f]{6})\" \}", plot_js
+    )
+    assert found, "SIGNAL_COLORS not found in ui/console-plot.js"
+    assert (FORCE_COLORS["f_h"], FORCE_COLORS["f_int"]) == found.groups()
+    forces = next(spec for spec in PLOTS if spec.key == "forces")
+    assert [s["stroke"] for s in forces.series] == list(found.groups())
+
+
 def test_panel_text_online_and_offline() -> None:
     rec = empty_records(1)[0]
     rec["trial_id"], rec["phase"], rec["label"], rec["raw_label"] = 7, TrialPhase.CONTACT, 2, 1
@@ -325,7 +338,10 @@ def test_serves_the_page_on_the_given_host_only(live: LiveView) -> None:
 def test_plots_and_panel_follow_a_trial(tmp_path: Path, live: LiveView) -> None:
     data = tmp_path / "data"
     with controller_process(data), ChannelClient(data) as client:
-        wait_for(lambda: live.online, 10.0, "the live view to attach")
+        # The target line comes from the controller's status document, published every 0.1 s
+        # after the heartbeat: a trial armed before the view has read one has no target in
+        # its first records, which the oracle below assumes (seen on a loaded machine).
+        wait_for(lambda: live.online and " Hz" in live.panel_text, 10.0, "the status document")
         live.set_window(30)
         client.request("arm", trial_id=7, condition=C3, target_depth_m=0.005)
         phases: set[str] = set()

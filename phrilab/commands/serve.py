@@ -22,7 +22,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, help="HTTP port (default 8000)")
     parser.add_argument("--database-url", help="SQLAlchemy URL (default DATA_DIR/phrilab.db)")
     parser.add_argument("--data-dir", type=Path, help="database, trial logs, models (./data)")
-    parser.add_argument("--robot", help="sim (default) or udp://HOST:PORT (a robot peer)")
+    parser.add_argument(
+        "--robot",
+        help="sim (default), udp://HOST:PORT (a robot peer) or franka://HOST (docs/robots.md)",
+    )
     parser.add_argument("--sensors", help="sim (default) or netft://HOST_INT,HOST_H")
     parser.add_argument("--rate", type=int, help="control-loop rate, Hz: 500 (default) or 1000")
     sim = parser.add_argument_group("simulated robot")
@@ -55,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
         rate_hz=args.rate,
         viser_port=args.viser_port,
     )
-    from server.app import ServeInfo, ServerOptions, serve
+    from server.serve import ServeInfo, serve
+    from server.station import ServerOptions
 
     options = ServerOptions(
         controller=not args.no_controller,
