@@ -48,6 +48,7 @@ SAFETY_TEXT: Final[Mapping[SafetyFlag, str]] = {
     SafetyFlag.ROBOT_FAULT: "robot fault",
     SafetyFlag.LOG_FAULT: "log fault",
     SafetyFlag.PARAMETER_INVALID: "parameter invalid",
+    SafetyFlag.DEPTH_LIMIT: "depth limit",
 }
 """What the console calls each safety flag (every flag but NONE must have one)."""
 

@@ -25,7 +25,7 @@ from analysis.study import (
 )
 from controller.errors import InputError
 from controller.sim.material import PRESETS, load_material
-from controller.sim.participant import draw_participant
+from controller.sim.participant import DRIVE_ONSET_N, draw_participant
 from controller.trialfile import read_trial
 from controller.wire import PHASE
 
@@ -172,10 +172,41 @@ def test_ground_truth_follows_the_physics() -> None:
     t_contact = t[np.argmax(truth == 2)]
     assert abs(t_drive - run.onsets_s["driving"]) <= 1 / 500 + 1e-9
     assert abs(t_contact - run.onsets_s["contact"]) <= 1 / 500 + 1e-9
-    # Before the grip nobody pushes: the handle force is sensor noise and bias only.
-    assert np.abs(rec["f_h_n"][truth == 0]).max() < 1.5
+    # Before the hand reaches the handle (0.2 s reaction + 0.3 s reach) only the sensors'
+    # noise, bias and the drill's vibration show; Idle ends below a few newtons.
+    early = t < 0.4
+    assert np.abs(rec["f_h_n"][early]).max() < 0.6
+    assert np.abs(rec["f_h_n"][truth == 0]).max() < DRIVE_ONSET_N + 1.5
     # At contact the bit is at the surface.
     assert abs(rec["x_m"][np.argmax(truth == 2)] - spec.surface_m) < 0.002
+
+
+def test_a_resting_hand_with_tremor_is_idle_and_driving_starts_with_intent() -> None:
+    """Truth Driving is the paper's label (first intentional force above a threshold), not
+    the touch: a hand resting on the handle, tremor and all, is Idle."""
+    from controller.sim.participant import FAST, draw_trial
+    from controller.sim.plant import REST, Plant, PlantConfig, Scene
+
+    person = replace(FAST, rest_p=1.0, rest_n=0.8, tremor_n=0.6)
+    intent = draw_trial(person, np.random.default_rng(2))
+    assert intent.rest_s >= 0.3
+    scene = Scene(person, intent, load_material("cardboard"), 4500.0, 0.2, seed=4)
+    plant = Plant([scene], PlantConfig(rate_hz=500.0))
+    resting, truth, f_vol = [], [], []
+    for _ in range(2500):
+        plant.measure()
+        plant.advance(np.array([0.0]), np.array([PHASE.ARMED], dtype=np.int8))
+        resting.append(plant.activity[0] == REST)
+        truth.append(int(plant.truth[0]))
+        f_vol.append(float(plant.f_vol[0]))
+    resting_ = np.array(resting)
+    truth_ = np.array(truth)
+    f_h_rest = np.array(f_vol)[resting_]
+    assert resting_.sum() >= 0.3 * 500 - 1
+    assert np.all(truth_[resting_] == 0)  # resting: Idle
+    assert 0.3 < np.median(f_h_rest) < DRIVE_ONSET_N  # a small resting force
+    onset = int(np.argmax(truth_ == 1))
+    assert abs(f_vol[onset]) > DRIVE_ONSET_N >= max(abs(f) for f in f_vol[:onset])
 
 
 @pytest.mark.slow
@@ -214,22 +245,31 @@ def test_calibration_targets() -> None:
     assert share(3, 1.0, 6.0) >= 0.85
 
 
-def test_plant_stability_threshold_by_analysis() -> None:
-    ply = PRESETS["plywood"]
-    ioac = critical_damping(plant_contact_loop(ply, alpha=1.0)).b_critical_nspm
-    foac = critical_damping(plant_contact_loop(ply, alpha=0.85)).b_critical_nspm
-    assert 250.0 < ioac < 300.0
+@pytest.mark.parametrize("material", ["cardboard", "plywood"])
+def test_plant_stability_threshold_by_analysis(material: str) -> None:
+    """The paper's map (its testing system): the IOAC threshold at m = 50 lies in 250-300 on
+    the testing workpiece, so b_low = 200 is unstable in Contact there; plywood is stiffer."""
+    mat = PRESETS[material]
+    ioac = critical_damping(plant_contact_loop(mat, alpha=1.0)).b_critical_nspm
+    foac = critical_damping(plant_contact_loop(mat, alpha=0.85)).b_critical_nspm
+    if material == "cardboard":
+        assert 250.0 < ioac < 300.0
+    else:
+        ioac_card = critical_damping(plant_contact_loop(PRESETS["cardboard"])).b_critical_nspm
+        assert ioac > ioac_card
     assert foac < 0.6 * ioac  # FOAC 0.85 lowers the threshold clearly
 
 
 @pytest.mark.slow
 def test_plant_stability_threshold_by_simulation() -> None:
-    ply = PRESETS["plywood"]
-    ioac = contact_growth(ply, [240.0, 290.0])
-    assert not ioac[0].stable  # below the threshold the contact oscillation grows
-    assert ioac[1].stable
-    assert ioac[0].ratio > 1.5 and ioac[1].ratio < 0.5
-    foac = contact_growth(ply, [150.0], alpha=0.85)
+    """An independent check of the analysis on the testing workpiece: the contact oscillation
+    grows at b_low = 200 and decays above the threshold; FOAC 0.85 is stable far below it."""
+    card = PRESETS["cardboard"]
+    ioac = contact_growth(card, [200.0, 240.0, 300.0])
+    assert not ioac[0].stable and not ioac[1].stable  # below the threshold it grows
+    assert ioac[2].stable
+    assert ioac[0].ratio > 1.5 and ioac[2].ratio < 0.7
+    foac = contact_growth(card, [150.0], alpha=0.85)
     assert foac[0].stable  # far below the IOAC threshold, FOAC 0.85 is still stable
 
 
@@ -313,3 +353,134 @@ def test_a_scene_placed_with_the_bit_in_the_material_stands_in_its_hole() -> Non
         plant.advance(np.array([-0.01]), np.array([PHASE.HOMING], dtype=np.int8))
         assert plant.f_env[0] == 0.0  # backing out of its own hole: nothing pushes
     assert plant.x[0] < 0.22
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "value"),
+    [
+        ("sensor_noise_scale=3", "sensor_noise_scale", 3.0),
+        ("bias_drift_scale=3,robot_bandwidth_scale=0.5", "robot_bandwidth_scale", 0.5),
+        ("motor_whole_trial=false", "motor_whole_trial", False),
+        ("register_stiffness=0", "register_stiffness", False),
+        (" ff_learning_rate = 0 ", "ff_learning_rate", 0.0),
+    ],
+)
+def test_world_options_parse(text: str, field: str, value: object) -> None:
+    from analysis.study import parse_world
+
+    assert getattr(parse_world(text), field) == value
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("noise=3", "KEY one of"),
+        ("sensor_noise_scale", "KEY=VALUE"),
+        ("sensor_noise_scale=loud", "sensor_noise_scale must be a number"),
+        ("sensor_noise_scale=0", "sensor_noise_scale must be > 0"),
+        ("motor_whole_trial=maybe", "motor_whole_trial must be true or false"),
+        ("ff_learning_rate=2", "ff_learning_rate must be 0-1"),
+    ],
+)
+def test_world_options_bad_input(text: str, message: str) -> None:
+    from analysis.study import parse_world
+
+    with pytest.raises(InputError, match=message):
+        parse_world(text)
+
+
+def test_world_options_reach_the_plant() -> None:
+    from analysis.study import WorldSpec
+
+    base = WorldSpec().plant_config(500.0)
+    shifted = WorldSpec(
+        sensor_noise_scale=3, bias_drift_scale=3, robot_bandwidth_scale=0.5, motor_whole_trial=False
+    ).plant_config(500.0)
+    assert shifted.sensors.noise_n == 3 * base.sensors.noise_n
+    assert shifted.sensors.drift_sd_nps == 3 * base.sensors.drift_sd_nps
+    assert shifted.robot.bandwidth_rad_s == 0.5 * base.robot.bandwidth_rad_s
+    assert base.drill.motor_whole_trial and not shifted.drill.motor_whole_trial
+
+
+def test_expected_damping_adapts_to_what_was_felt_in_order() -> None:
+    """An exponential average over the person's earlier trials, in their order, from the
+    conditions alone (so a study stays batch-parallel)."""
+    from controller.sim.participant import expected_damping
+
+    assert expected_damping(200.0, [400.0, 400.0, 200.0], 0.5) == [200.0, 300.0, 350.0]
+    plan = plan_study(preset("paper-testing", participants=2, seed=3))
+    felt = {"C1": 400.0, "C2": 200.0, "C3": 200.0}
+    for person in plan.participants:
+        mine = [t for t in plan.trials if t.participant == person.code]
+        want = expected_damping(person.ff_nspm, [felt[t.condition] for t in mine])
+        assert [t.expected_damping_nspm for t in mine] == want
+    k_reg = [t.registered_stiffness_npm for t in plan.trials]
+    k_e = plan.material.k_e_npm
+    assert len(set(k_reg)) == len(k_reg) and all(0.6 * k_e < k < 1.6 * k_e for k in k_reg)
+
+
+def test_the_motor_runs_in_idle_unless_switched_off() -> None:
+    """Spindle vibration at the interaction sensor before anyone touches the handle."""
+    from controller.sim.participant import FAST, draw_trial
+    from controller.sim.plant import DrillModel, Plant, PlantConfig, Scene, SensorModel
+
+    quiet = SensorModel(noise_n=0.0, tare_residue_sd_n=0.0, drift_sd_nps=0.0, quantum_n=1e-6)
+    spread = {}
+    for on in (True, False):
+        scene = Scene(
+            FAST,
+            draw_trial(FAST, np.random.default_rng(1)),
+            PRESETS["cardboard"],
+            4500.0,
+            0.2,
+            seed=2,
+        )
+        cfg = PlantConfig(rate_hz=500.0, sensors=quiet, drill=DrillModel(motor_whole_trial=on))
+        plant = Plant([scene], cfg)
+        f = []
+        for _ in range(50):  # 0.1 s: still waiting for START
+            f.append(float(plant.measure()["f_int_n"][0]))
+            plant.advance(np.array([0.0]), np.array([PHASE.NONE], dtype=np.int8))
+        spread[on] = float(np.std(f))
+    assert spread[True] > 0.1 and spread[False] < 1e-6
+
+
+def test_bias_drifts_during_a_trial() -> None:
+    from controller.sim.participant import FAST, draw_trial
+    from controller.sim.plant import Plant, PlantConfig, Scene, SensorModel
+
+    drift = SensorModel(noise_n=0.0, drift_sd_nps=0.05, tare_residue_sd_n=0.1)
+    scene = Scene(
+        FAST, draw_trial(FAST, np.random.default_rng(1)), PRESETS["cardboard"], 4500.0, 0.2, seed=7
+    )
+    plant = Plant([scene], PlantConfig(rate_hz=500.0, sensors=drift))
+    start = plant.bias_h[0]
+    for _ in range(1000):
+        plant.advance(np.array([0.0]), np.array([PHASE.NONE], dtype=np.int8))
+    assert plant.bias_h[0] != start  # 2 s later the bias has moved, linearly
+    assert (plant.bias_h[0] - start) == pytest.approx(2.0 * plant._drift_h[0] * 500.0, rel=1e-6)
+
+
+def test_hesitant_population_is_drawn_from_its_own_distributions() -> None:
+    a = plan_study(preset("paper-testing", participants=6, population="hesitant"))
+    assert all(p.react_start_s >= 1.0 and p.rest_p >= 0.7 for p in a.participants)
+    with pytest.raises(InputError, match="unknown population 'calm'"):
+        preset("paper-testing", population="calm")
+
+
+@pytest.mark.parametrize(
+    ("f_h", "f_int", "label"),
+    [
+        (0.0, 0.0, 0),  # nothing: Idle
+        (1.0, 1.0, 1),  # a steady grip: Driving by |F_h|
+        (20.0, 5.0, 2),  # the forces part ways: Contact
+    ],
+)
+def test_the_audits_three_threshold_rule(f_h: float, f_int: float, label: int) -> None:
+    from benchmarks.cues import rule_labels
+
+    n = 200
+    out = rule_labels(np.full(n, f_h), np.full(n, f_int))
+    assert out[-1] == label
+    wobble = 0.3 * np.sin(np.arange(n) * 2 * np.pi * 10 / 500)  # 10 Hz tremor, 0.21 N std
+    assert rule_labels(wobble, wobble)[-1] == 1  # the spread term alone says Driving

@@ -504,11 +504,16 @@ def test_event_text_round_trips_cut_on_a_character_boundary(text: str) -> None:
     ev = np.zeros(1, dtype=EVENT_DTYPE)
     ev["text"] = encode_text(text)
     back = decode_text(ev["text"][0])
+    text = text.encode("utf-8", errors="replace").decode()  # lone surrogates become "?"
     size = len(text.encode())
     if size <= EVENT_TEXT_BYTES:
         assert back == text
     else:  # cut to fit, never inside a character (a UTF-8 character is at most 4 bytes)
         assert text.startswith(back) and EVENT_TEXT_BYTES - 4 < len(back.encode()) <= 96
+
+
+def test_event_text_with_a_lone_surrogate_is_written_not_raised() -> None:
+    assert decode_text(encode_text("bad \ud800 reason")) == "bad ? reason"
 
 
 def test_empty_records_mark_labels_unknown() -> None:

@@ -134,6 +134,7 @@ class SafetyFlag(IntFlag):
     ROBOT_FAULT = 1 << 8  # robot reported a fault or state stopped arriving
     LOG_FAULT = 1 << 9  # the durable trial log could not be written
     PARAMETER_INVALID = 1 << 10  # a scheduled parameter was invalid: last valid kept
+    DEPTH_LIMIT = 1 << 11  # depth at the limit (target + margin): motion further in blocked
 
     @property
     def stops(self) -> bool:
@@ -168,8 +169,9 @@ def empty_records(n: int) -> np.ndarray:
 
 
 def encode_text(text: str) -> bytes:
-    """Event text as NUL-padded UTF-8, cut on a character boundary to fit."""
-    raw = text.encode("utf-8")
+    """Event text as NUL-padded UTF-8, cut on a character boundary to fit. A character UTF-8
+    cannot hold (a lone surrogate from a peer's JSON) becomes "?": an event never raises."""
+    raw = text.encode("utf-8", errors="replace")
     if len(raw) <= EVENT_TEXT_BYTES:
         return raw
     return raw[:EVENT_TEXT_BYTES].decode("utf-8", errors="ignore").encode("utf-8")
