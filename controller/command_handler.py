@@ -248,14 +248,17 @@ class CommandHandler:
                 "sensors": self.cfg.sensors,
                 "software_version": __version__,
                 "bias_n": list(self.tare.bias_n),
+                "workpiece_stiffness_npm": cmd.workpiece_stiffness_npm,
             },
         )
+        stiffness = cmd.workpiece_stiffness_npm
         loop.start_trials(
             np.array([0]),
             np.array([state.x_m]),
             np.array([np.nan if surface is None else surface]),
             np.array([cmd.target_depth_m]),
             [cmd.condition],
+            stiffness_npm=np.array([np.nan if stiffness is None else stiffness]),
         )
         phase = int(loop.phase)
         self.robot.show(phase)  # a simulated participant starts its attempt this cycle

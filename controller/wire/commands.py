@@ -42,6 +42,9 @@ TARGET_DEPTH_MAX_M: Final = 0.05
 SURFACE_MIN_M: Final = -1.0
 SURFACE_MAX_M: Final = 2.0
 """The range of a calibrated workpiece surface position along X, m (robot frame)."""
+STIFFNESS_MIN_NPM: Final = 100.0
+STIFFNESS_MAX_NPM: Final = 1e8
+"""Registered workpiece contact stiffness range, N/m (a registration outside it is a mistake)."""
 REASON_MAX_CHARS: Final = 200
 T = TypeVar("T")
 
@@ -138,6 +141,8 @@ class ArmRequest(Request, tag="arm", kw_only=True):
     from the simulated robot or detect it at Contact (a distance schedule needs it given).
     source: the subtask source; default "model" when a model file is given, else "oracle".
     model: path of a classifier model file (.phm), for source "model".
+    workpiece_stiffness_npm: the workpiece's registered contact stiffness, N/m: the depth
+    estimate takes the elastic compression out with it (controller.depth); null: none.
     """
 
     trial_id: Annotated[int, msgspec.Meta(gt=0)]
@@ -148,6 +153,9 @@ class ArmRequest(Request, tag="arm", kw_only=True):
         | Literal["detect"]
         | None
     ) = "detect"
+    workpiece_stiffness_npm: (
+        Annotated[float, msgspec.Meta(ge=STIFFNESS_MIN_NPM, le=STIFFNESS_MAX_NPM)] | None
+    ) = None
     source: Source | None = None
     model: str | None = None
 

@@ -18,10 +18,10 @@ export const ACTIVE_PHASES = Object.freeze(["armed", "driving", "contact", "targ
 export const FINISHED_PHASES = Object.freeze(["done", "aborted", "faulted"]);
 
 /** SafetyFlag bits by name (a record's safety_flags) */
-export const SAFETY_FLAGS = Object.freeze({"VELOCITY_LIMIT": 1, "ACCELERATION_LIMIT": 2, "FORCE_LIMIT": 4, "WORKSPACE": 8, "ESTOP": 16, "NONFINITE": 32, "SOURCE_FALLBACK": 64, "PASSIVITY": 128, "ROBOT_FAULT": 256, "LOG_FAULT": 512, "PARAMETER_INVALID": 1024});
+export const SAFETY_FLAGS = Object.freeze({"VELOCITY_LIMIT": 1, "ACCELERATION_LIMIT": 2, "FORCE_LIMIT": 4, "WORKSPACE": 8, "ESTOP": 16, "NONFINITE": 32, "SOURCE_FALLBACK": 64, "PASSIVITY": 128, "ROBOT_FAULT": 256, "LOG_FAULT": 512, "PARAMETER_INVALID": 1024, "DEPTH_LIMIT": 2048});
 
 /** what the console calls each SafetyFlag bit */
-export const SAFETY_NAMES = Object.freeze({"1": "velocity limit", "2": "acceleration limit", "4": "force limit", "8": "workspace", "16": "E-STOP", "32": "non-finite input", "64": "source fallback", "128": "passivity", "256": "robot fault", "512": "log fault", "1024": "parameter invalid"});
+export const SAFETY_NAMES = Object.freeze({"1": "velocity limit", "2": "acceleration limit", "4": "force limit", "8": "workspace", "16": "E-STOP", "32": "non-finite input", "64": "source fallback", "128": "passivity", "256": "robot fault", "512": "log fault", "1024": "parameter invalid", "2048": "depth limit"});
 
 /** bits that force v_ref to zero */
 export const STOPPING_FLAGS = 308;
