@@ -41,8 +41,10 @@ def app_client(engine: Any, db_url: str, tmp_path: Path) -> Iterator[Any]:
     from server.settings import get_settings
     from server.station import ServerOptions
 
-    settings = get_settings(data_dir=tmp_path / "data", database_url=db_url, operator_token=TOKEN)
-    app = create_app(settings, ServerOptions(controller=False, station="unit", liveview=False))
+    settings = get_settings(
+        data_dir=tmp_path / "data", database_url=db_url, operator_token=TOKEN, station="unit"
+    )
+    app = create_app(settings, ServerOptions(controller=False, liveview=False))
     with TestClient(app, raise_server_exceptions=False) as client:
         client.headers.update(AUTH)
         yield client
