@@ -4,6 +4,7 @@ cutting model, which the controller never sees), with good and deliberately bad 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import numpy as np
@@ -46,13 +47,9 @@ STIFF = replace(PRESETS["plywood"], name="stiff", k_e_npm=20000.0)
 STABLE = parse_condition({"name": "b600", "controller": "ioac", "m": 50, "b": 600, "alpha": 1.0})
 
 
-def _run(
-    material: Material,
-    source: str,
-    registered: bool = True,
-    stiffness_error: float | None = 0.0,
-    seeds: tuple[int, ...] = (1, 2),
-) -> list[TrialRun]:
+def _scenes(
+    material: Material, registered: bool, stiffness_error: float | None, seeds: tuple[int, ...]
+) -> list[Scene]:
     scenes = []
     for seed in seeds:
         intent = draw_trial(FAST, np.random.default_rng(seed))
@@ -69,38 +66,58 @@ def _run(
                 stiffness_npm=k_reg,
             )
         )
+    return scenes
+
+
+# Each case: (material, surface registered, registered stiffness error or None for none).
+GOOD_CASES: dict[str, tuple[Material, bool, float | None]] = {
+    "card": (PRESETS["cardboard"], True, 0.0),
+    "card-detect": (PRESETS["cardboard"], False, 0.0),  # surface found by the contact force
+    "card+10%": (PRESETS["cardboard"], True, 0.1),  # registered 10 % too stiff
+    "card-10%": (PRESETS["cardboard"], True, -0.1),  # ... 10 % too soft
+    "soft": (SOFT, True, 0.0),
+    "stiff-detect": (STIFF, False, 0.0),
+    "soft-unregistered": (SOFT, True, None),
+}
+BAD_CASES: dict[str, tuple[Material, bool, float | None]] = {
+    f"{material.name}-{'registered' if registered else 'detect'}": (material, registered, 0.1)
+    for material in (PRESETS["cardboard"], STIFF, SOFT)
+    for registered in (True, False)
+}
+
+
+@functools.cache
+def _runs(source: str) -> dict[str, list[TrialRun]]:
+    """Every case of `source` in one batched simulation (the runner's rows are independent,
+    so a batch gives each trial what it would get alone), two seeds per case."""
+    cases = GOOD_CASES if source == "oracle" else BAD_CASES
+    seeds = (1, 2)
+    scenes = [s for case in cases.values() for s in _scenes(*case, seeds)]
     factories = {
         "oracle": lambda b, r: OracleSource(b),
         "never-contact": lambda b, r: Constant(b, DRIVING),
         "always-contact": lambda b, r: Constant(b, CONTACT),
     }
     settings = TrialSettings(target_depth_m=TARGET, depth_margin_m=MARGIN, timeout_s=25.0)
-    return run_trials(
+    runs = run_trials(
         scenes,
         [STABLE] * len(scenes),
         factories[source],
         LoopConfig(rate_hz=RATE, trial=settings),
         PlantConfig(rate_hz=RATE),
     )
+    n = len(seeds)
+    return {name: runs[i * n : (i + 1) * n] for i, name in enumerate(cases)}
 
 
-@pytest.mark.parametrize(
-    ("material", "registered", "error"),
-    [
-        (PRESETS["cardboard"], True, 0.0),
-        (PRESETS["cardboard"], False, 0.0),  # surface found by the contact force
-        (PRESETS["cardboard"], True, 0.1),  # registered 10 % too stiff
-        (PRESETS["cardboard"], True, -0.1),  # ... 10 % too soft
-        (SOFT, True, 0.0),
-        (STIFF, False, 0.0),
-    ],
-    ids=["card", "card-detect", "card+10%", "card-10%", "soft", "stiff-detect"],
-)
-def test_retract_follows_the_hole(material: Material, registered: bool, error: float) -> None:
+@pytest.mark.parametrize("case", [c for c in GOOD_CASES if c != "soft-unregistered"])
+def test_retract_follows_the_hole(case: str) -> None:
     """With a good classifier RETRACT shows when the hole, not the elastic press, reaches
     the target: within the registration error's share of the compression (plus the
     filter's lag), on soft and stiff workpieces."""
-    for run in _run(material, "oracle", registered, error):
+    material, _, error = GOOD_CASES[case]
+    assert error is not None
+    for run in _runs("oracle")[case]:
         assert run.outcome == "done"
         hole = run.extra["hole_at_target_m"]
         press = 30.0 * material.push_factor / material.k_e_npm  # about the thrust's compression
@@ -109,20 +126,17 @@ def test_retract_follows_the_hole(material: Material, registered: bool, error: f
 
 def test_an_unregistered_workpiece_is_drilled_short_never_deep() -> None:
     """Without a registered stiffness the depth is the tip's: RETRACT comes early."""
-    for run in _run(SOFT, "oracle", stiffness_error=None):
+    for run in _runs("oracle")["soft-unregistered"]:
         assert run.outcome == "done"
         assert 0.0005 < run.extra["hole_at_target_m"] < TARGET - 0.002  # soft: mm of press
 
 
-@pytest.mark.parametrize("registered", [True, False], ids=["registered", "detect"])
+@pytest.mark.parametrize("case", list(BAD_CASES))
 @pytest.mark.parametrize("source", ["never-contact", "always-contact"])
-@pytest.mark.parametrize("material", [PRESETS["cardboard"], STIFF, SOFT], ids=lambda m: m.name)
-def test_a_bad_classifier_never_drills_past_the_limit(
-    source: str, registered: bool, material: Material
-) -> None:
+def test_a_bad_classifier_never_drills_past_the_limit(source: str, case: str) -> None:
     """Issue 14's phantom surface: the classifier's verdict sets no surface and cannot carry
     the hole past target + margin; RETRACT shows and the safety flag is raised."""
-    for run in _run(material, source, registered, 0.1):
+    for run in _runs(source)[case]:
         rec = run.records
         assert run.hole_depth_m <= TARGET + MARGIN, (source, run.hole_depth_m)
         assert run.hole_depth_m > TARGET - 0.001  # it did drill: the limit, not a stall
