@@ -6,6 +6,8 @@ file starts once per test session (see tests/pg.py).
 - `db_url`: an empty database, once per backend (`sqlite`, `postgres` marked `postgres`).
 - `engine`, `dbsession`: that database migrated to head, an engine and a session on it.
 - `clean_environment`: no PHRILAB_* variables, an empty working directory (settings tests).
+- a watchdog on every `browser` test: past BROWSER_DEADLINE_S its Chromium is killed, so a
+  page that never answers fails the test instead of stalling the run.
 """
 
 from __future__ import annotations
@@ -20,6 +22,34 @@ if TYPE_CHECKING:  # imported in the fixtures: tests that need no database do no
     from pg import PostgresServer
     from sqlalchemy import Engine
     from sqlalchemy.orm import Session
+
+
+# Below pytest-timeout's 300 s, whose SIGALRM Playwright's event loop swallows.
+BROWSER_DEADLINE_S = 270.0
+
+
+@pytest.fixture(autouse=True)
+def _browser_watchdog(request: pytest.FixtureRequest) -> Iterator[None]:
+    if request.node.get_closest_marker("browser") is None:
+        yield
+        return
+    import threading
+
+    from phrilab.browser import kill_browsers
+
+    killed: list[int] = []
+    timer = threading.Timer(BROWSER_DEADLINE_S, lambda: killed.append(kill_browsers()))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+    if killed:
+        pytest.fail(
+            f"browser watchdog: the test ran past {BROWSER_DEADLINE_S:.0f} s; "
+            f"{killed[0]} Chromium process(es) killed"
+        )
 
 
 @pytest.fixture
