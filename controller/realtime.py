@@ -38,7 +38,8 @@ def request_realtime(
     except (OSError, AttributeError, IndexError) as exc:
         granted["cpu_affinity"] = f"refused: {exc}"
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        # RESET_ON_FORK: nothing the controller starts (threads, processes) inherits FIFO.
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
         granted["realtime_priority"] = f"SCHED_FIFO {priority}"
     except (OSError, AttributeError) as exc:
         granted["realtime_priority"] = f"refused: {exc}"

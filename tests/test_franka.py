@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -215,6 +216,23 @@ def _cycles(robot: FrankaRobot, commands: np.ndarray) -> np.ndarray:
 
 @pytest.mark.franka
 @pytest.mark.slow
+@pytest.mark.franka
+def test_connecting_leaves_the_callers_scheduling_alone(sim: FrankaSim) -> None:
+    """libfranka raises the thread that opens a robot to SCHED_FIFO 99: the driver puts the
+    caller's thread back, or everything it starts later (a browser, a server) inherits a
+    real-time priority and can starve the machine (it stalled a whole CI run)."""
+    _relaunch_if_dead(sim)
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    r = FrankaRobot(parse_franka_url(sim.url + "?timeout_ms=500"))
+    r.connect()
+    try:
+        assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
+        r.read_state(r.state_timeout_s)
+    finally:
+        r.disconnect()
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
+
+
 def test_connect_and_read(robot: FrankaRobot) -> None:
     states = [robot.read_state(robot.state_timeout_s) for _ in range(200)]
     for _ in states:

@@ -54,7 +54,8 @@ import select
 import socket
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any, Final, Literal
 from urllib.parse import parse_qsl
@@ -305,6 +306,25 @@ class _Shared:
     alive: bool = False  # a connection to the robot exists
 
 
+@contextmanager
+def _scheduling_kept() -> Iterator[None]:
+    """The calling thread's scheduling policy and priority as they were before the block.
+
+    libfranka raises the thread that opens a robot to SCHED_FIFO 99 (even with kIgnore,
+    when it may): the caller's thread (the controller's main loop, a test's main thread)
+    must not stay there, or everything it forks later inherits it and can starve the
+    machine. The robot thread gets its priority from libfranka's control loop itself."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            try:
+                os.sched_setscheduler(0, policy, param)
+            except OSError:  # lowering one's own priority is always allowed; be safe anyway
+                pass
+
+
 class FrankaRobot(RobotDriver):
     """RobotDriver over a Franka arm (see the module docstring)."""
 
@@ -487,6 +507,10 @@ class FrankaRobot(RobotDriver):
 
     def _open(self) -> Any:
         """Connect to the robot, set its collision behaviour; its first state."""
+        with _scheduling_kept():
+            return self._open_robot()
+
+    def _open_robot(self) -> Any:
         pf, cfg = self._pf, self.config
         rt = pf.RealtimeConfig.kEnforce if cfg.realtime == "enforce" else pf.RealtimeConfig.kIgnore
         before = _udp_sockets()
