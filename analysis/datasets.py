@@ -42,7 +42,7 @@ import numpy as np
 from analysis.labels import labels_from_onsets, rate_from_times, suggest_onsets
 from controller.errors import InputError
 from controller.mlp import TRANSFORMS, feature_transform
-from controller.sources import FEATURES
+from controller.sources import FEATURES, parse_features
 from controller.subtask import N_CLASSES, NAMES
 from controller.trialfile import SUFFIX, read_trial
 from controller.wire import TrialPhase
@@ -279,12 +279,15 @@ def window_ends(trial: LabelledTrial, window: int, stride: int = 1) -> np.ndarra
 
 
 def trial_windows(
-    trial: LabelledTrial, window: int = 60, stride: int = 1
+    trial: LabelledTrial,
+    window: int = 60,
+    stride: int = 1,
+    features: tuple[str, ...] = FEATURES,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Raw windows (m, window * 3) float64, time-major, and their labels (m,) int64."""
+    """Raw windows (m, window * n_features) float64, time-major, and their labels (m,) int64."""
     ends = window_ends(trial, window, stride)
-    sig = trial.signals
-    x = np.lib.stride_tricks.sliding_window_view(sig, (window, len(FEATURES)))[:, 0]
+    sig = trial.signals[:, feature_columns(features)]
+    x = np.lib.stride_tricks.sliding_window_view(sig, (window, len(features)))[:, 0]
     return x[ends - (window - 1)].reshape(len(ends), -1).copy(), trial.labels[ends].astype(np.int64)
 
 
@@ -305,13 +308,13 @@ class WindowSet:
     """Windows of several trials without copying them: the concatenated raw signals, the index
     of each window's last sample, and the normalisation that `batch` applies."""
 
-    signals: np.ndarray  # (N, 3) float64, raw features of all trials back to back
+    signals: np.ndarray  # (N, n_features) float64, raw features of all trials back to back
     ends: np.ndarray  # (m,) int64 into signals
     labels: np.ndarray  # (m,) int64
     trial: np.ndarray  # (m,) int64 index into `keys`
     keys: tuple[str, ...]
     window: int
-    mean: np.ndarray  # (3,) of the transformed features
+    mean: np.ndarray  # (n_features,) of the transformed features
     std: np.ndarray
     transform: str = "standard"
     scale: np.ndarray | None = None
@@ -320,12 +323,13 @@ class WindowSet:
         return int(self.ends.size)
 
     def raw(self, idx: np.ndarray) -> np.ndarray:
-        """Raw windows (k, window, 3) float64, oldest sample first."""
+        """Raw windows (k, window, n_features) float64, oldest sample first."""
         e = self.ends[idx]
         return self.signals[e[:, None] + np.arange(-(self.window - 1), 1)]
 
     def normalise(self, raw: np.ndarray) -> np.ndarray:
-        """(k, window, 3) raw -> (k, window * 3) float32, transformed and standardised."""
+        """(k, window, n_features) raw -> (k, window * n_features) float32, transformed and
+        standardised."""
         g = feature_transform(raw, self.transform, self.scale)
         return ((g - self.mean) / self.std).astype(np.float32).reshape(raw.shape[0], -1)
 
@@ -335,9 +339,9 @@ class WindowSet:
         gains: np.ndarray | None = None,
         offsets: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Normalised windows (k, window * 3) float32 and labels (k,) for window indices;
-        `gains` (k, 3) multiply, then `offsets` (k, 3) add to, each window's raw features
-        (augmentation)."""
+        """Normalised windows (k, window * n_features) float32 and labels (k,) for window
+        indices; `gains` and `offsets` (k, n_features) multiply, then add to, each window's raw
+        features (augmentation)."""
         raw = self.raw(idx)
         if gains is not None:
             raw = raw * gains[:, None, :]
@@ -363,13 +367,24 @@ class DatasetConfig:
     seed: int = 1  # of the split
     whole_trial: bool = False  # False: up to RETRACT
     transform: str = "standard"  # feature transform before standardising: standard, asinh
-    scale: tuple[float, float, float] = ASINH_SCALE  # asinh scale per feature
+    scale: tuple[float, float, float] = ASINH_SCALE  # asinh scale per feature of FEATURES
+    features: tuple[str, ...] = FEATURES  # the window's features (a subset, FEATURES order)
+
+    @property
+    def columns(self) -> list[int]:
+        """Indices of the chosen features in FEATURES (and in `LabelledTrial.signals`)."""
+        return feature_columns(self.features)
 
     @property
     def scale_array(self) -> np.ndarray | None:
-        return np.array(self.scale, dtype=float) if self.transform == "asinh" else None
+        """asinh scale of each chosen feature (None for the standard transform)."""
+        if self.transform != "asinh":
+            return None
+        return np.array(self.scale, dtype=float)[self.columns]
 
     def __post_init__(self) -> None:
+        if parse_features(self.features) != tuple(self.features):
+            raise InputError(f"features {list(self.features)} must be in FEATURES order")
         if self.transform not in TRANSFORMS:
             raise InputError(f"unknown feature transform {self.transform!r} ({TRANSFORMS})")
         if not all(np.isfinite(x) and x > 0 for x in self.scale):
@@ -424,21 +439,26 @@ def split_trials(
     return train, val
 
 
+def feature_columns(features: Sequence[str]) -> list[int]:
+    return [FEATURES.index(f) for f in features]
+
+
 def _window_set(
     trials: Sequence[LabelledTrial], config: DatasetConfig, mean: np.ndarray, std: np.ndarray
 ) -> WindowSet:
     sigs, ends, labels, which = [], [], [], []
     offset = 0
+    cols = config.columns
     for i, t in enumerate(trials):
         e = window_ends(t, config.window, config.stride)
-        part = t.signals[: t.end]
+        part = t.signals[: t.end][:, cols]
         sigs.append(part)
         ends.append(e + offset)
         labels.append(t.labels[e].astype(np.int64))
         which.append(np.full(e.size, i, dtype=np.int64))
         offset += part.shape[0]
     return WindowSet(
-        signals=np.concatenate(sigs) if sigs else np.zeros((0, len(FEATURES))),
+        signals=np.concatenate(sigs) if sigs else np.zeros((0, len(cols))),
         ends=np.concatenate(ends) if ends else np.zeros(0, np.int64),
         labels=np.concatenate(labels) if labels else np.zeros(0, np.int64),
         trial=np.concatenate(which) if which else np.zeros(0, np.int64),
@@ -458,11 +478,13 @@ def normalisation(
     samples of these trials."""
     cfg = config or DatasetConfig()
     sig = feature_transform(
-        np.concatenate([t.signals[: t.end] for t in trials]), cfg.transform, cfg.scale_array
+        np.concatenate([t.signals[: t.end][:, cfg.columns] for t in trials]),
+        cfg.transform,
+        cfg.scale_array,
     )
     mean, std = sig.mean(axis=0), sig.std(axis=0)
     if not (std > 0).all():
-        flat = [FEATURES[i] for i in np.flatnonzero(~(std > 0))]
+        flat = [cfg.features[i] for i in np.flatnonzero(~(std > 0))]
         raise InputError(f"feature {flat[0]} is constant in the training data")
     return mean, std
 

@@ -18,9 +18,17 @@ metrics compare with the true labels:
   Contact, each divided by the class's true count; a row without samples is all 0); overall
   and per condition, for raw and processed labels. An invalid raw label (-1, non-finite input)
   counts as wrong and falls in no column (its row then sums to less than 1).
-- detection delay per transition: the first sample whose processed label reaches Driving
-  (Driving or Contact) / Contact, minus the true onset, in ms; median, mean, p90 over trials,
-  and misses = trials whose transition was never detected. Negative: detected too early.
+- events (`transition_events`): every change of the processed label is an *entry* into a
+  class. The detection of a true transition (Idle -> Driving at the first truth >= Driving,
+  Driving -> Contact at the first truth Contact) is the first entry into the class (Driving:
+  any label >= Driving; Contact: Contact) *on time or late*, i.e. at or after the true onset
+  (a causal classifier cannot know before the person drives or the bit touches). Its delay
+  (>= 0 ms) goes into the delay statistics (median, mean, p90 over trials). An entry before
+  the true onset is an *early detection*: a false alarm, counted, never a negative delay. A
+  *false transition* is any change of the processed label within the counted samples other
+  than the (at most one per transition) on-time-or-late detections; early detections are
+  false transitions too. A miss: the label never reaches the class at or after the onset
+  (a label that entered early and stayed is early, not missed, and has no delay).
 
 Which samples count: from the start to RETRACT (the first sample with phase TARGET), as the
 paper labelled its recordings up to the target depth (`whole_trial` counts the retract too).
@@ -103,24 +111,39 @@ def classification_metrics(y_true: np.ndarray, y_pred: np.ndarray) -> ClassMetri
 
 @dataclass(frozen=True)
 class DelayStats:
+    """Delays of the on-time-or-late detections of one transition (ms, >= 0)."""
+
     median: float | None
     mean: float | None
     p90: float | None
-    misses: int
-    n: int  # trials with this transition detected
+    misses: int  # trials whose label never reached the class at or after the true onset
+    n: int  # trials with an on-time-or-late detection (the delays' count)
+    early: int = 0  # early detections (entries before the true onset: false alarms)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"median": self.median, "mean": self.mean, "p90": self.p90, "misses": self.misses}
+        return {
+            "median": self.median,
+            "mean": self.mean,
+            "p90": self.p90,
+            "misses": self.misses,
+            "n": self.n,
+            "early": self.early,
+        }
 
 
-def delay_stats(delays_ms: Sequence[float | None]) -> DelayStats:
-    """None entries are misses."""
+def delay_stats(delays_ms: Sequence[float | None], early: int = 0) -> DelayStats:
+    """None entries are misses; `early` is carried along (counted by `transition_events`)."""
     d = np.array([x for x in delays_ms if x is not None], dtype=float)
     misses = sum(x is None for x in delays_ms)
     if d.size == 0:
-        return DelayStats(None, None, None, misses, 0)
+        return DelayStats(None, None, None, misses, 0, early)
     return DelayStats(
-        float(np.median(d)), float(d.mean()), float(np.percentile(d, 90)), misses, int(d.size)
+        float(np.median(d)),
+        float(d.mean()),
+        float(np.percentile(d, 90)),
+        misses,
+        int(d.size),
+        early,
     )
 
 
@@ -129,20 +152,103 @@ def first_index(mask: np.ndarray) -> int | None:
     return int(hit[0]) if hit.size else None
 
 
+TRANSITIONS: tuple[tuple[str, int], ...] = (("driving", DRIVING), ("contact", CONTACT))
+"""The paper's two transitions and the class each enters (Driving: any label >= Driving)."""
+
+
+def _in_class(labels: np.ndarray, code: int) -> np.ndarray:
+    return labels >= code if code == DRIVING else labels == code
+
+
+@dataclass(frozen=True)
+class TrialEvents:
+    """Event-level figures of one trial's processed labels against its truth.
+
+    delays_ms[t]: the on-time-or-late detection's delay (ms, >= 0); None if there is none (a
+    miss, or a label that entered early and stayed); False if the truth has no transition t.
+    """
+
+    delays_ms: dict[str, float | None | bool]
+    early: dict[str, int]  # entries into the class before the true onset (false alarms)
+    missed: dict[str, bool]  # never in the class at or after the true onset
+    changes: int  # changes of the processed label within the counted samples
+    false_transitions: int  # changes that are not an on-time-or-late detection
+
+
+def transition_events(
+    truth: np.ndarray, processed: np.ndarray, rate_hz: float, end: int | None = None
+) -> TrialEvents:
+    """Detections, early detections and false transitions (module docstring: definitions).
+
+    Changes are counted in samples [0, end) (the counted part, default all); detections are
+    searched over the whole recording, as a late Contact may come after RETRACT offline.
+    """
+    proc = np.asarray(processed)
+    stop = proc.size if end is None else int(end)
+    change = np.flatnonzero(proc[1:stop] != proc[: max(stop - 1, 0)]) + 1
+    matched: set[int] = set()
+    delays: dict[str, float | None | bool] = {}
+    early: dict[str, int] = {}
+    missed: dict[str, bool] = {}
+    for name, code in TRANSITIONS:
+        onset = first_index(_in_class(np.asarray(truth), code))
+        if onset is None:
+            delays[name], early[name], missed[name] = False, 0, False
+            continue
+        inside = _in_class(proc, code)
+        entries = np.flatnonzero(inside & ~np.concatenate([[False], inside[:-1]]))
+        early[name] = int((entries < onset).sum())
+        late = entries[entries >= onset]
+        if late.size:
+            delays[name], missed[name] = (int(late[0]) - onset) * 1000.0 / rate_hz, False
+            matched.add(int(late[0]))
+        else:
+            delays[name] = None
+            missed[name] = not (onset < proc.size and bool(inside[onset]))
+    n_false = int(sum(int(k) not in matched for k in change))
+    return TrialEvents(delays, early, missed, int(change.size), n_false)
+
+
 def transition_delays(
     truth: np.ndarray, processed: np.ndarray, rate_hz: float
 ) -> dict[str, float | None | bool]:
-    """{"driving": ms or None (missed), "contact": ...}; a transition absent from the truth
-    maps to False (not counted)."""
-    out: dict[str, float | None | bool] = {}
-    for name, code in (("driving", DRIVING), ("contact", CONTACT)):
-        true = first_index(truth >= code) if code == DRIVING else first_index(truth == code)
-        if true is None:
-            out[name] = False
-            continue
-        got = first_index(processed >= code) if code == DRIVING else first_index(processed == code)
-        out[name] = None if got is None else (got - true) * 1000.0 / rate_hz
-    return out
+    """{"driving": ms or None, "contact": ...}: the on-time-or-late detections' delays
+    (`transition_events`); a transition absent from the truth maps to False."""
+    return transition_events(truth, processed, rate_hz).delays_ms
+
+
+@dataclass(frozen=True)
+class EventStats:
+    """Event-level figures over trials."""
+
+    trials: int
+    false_transitions: int
+    early: dict[str, int]
+
+    @property
+    def false_transitions_per_trial(self) -> float | None:
+        return self.false_transitions / self.trials if self.trials else None
+
+    @property
+    def early_detections(self) -> int:
+        return int(sum(self.early.values()))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "false_transitions_per_trial": self.false_transitions_per_trial,
+            "early_detections": self.early_detections,
+            "false_transitions": self.false_transitions,
+            "trials": self.trials,
+            "early": dict(self.early),
+        }
+
+
+def event_stats(events: Sequence[TrialEvents]) -> EventStats:
+    return EventStats(
+        trials=len(events),
+        false_transitions=int(sum(e.false_transitions for e in events)),
+        early={name: int(sum(e.early[name] for e in events)) for name, _ in TRANSITIONS},
+    )
 
 
 # ---------------------------------------------------------------------------------- labellers
@@ -160,12 +266,12 @@ def mlp_raw_labels(model: MlpModel, trial: LabelledTrial, chunk: int = 4096) -> 
             f"{trial.key}: recorded at {trial.rate_hz:g} Hz, the model was trained at "
             f"{model.rate_hz:g} Hz"
         )
-    sig = trial.signals
+    sig = trial.signals[:, [FEATURES.index(f) for f in model.features]]
     n, w = sig.shape[0], model.window
     raw = np.full(n, IDLE, dtype=np.int8)
     if n < w:
         return raw
-    win = np.lib.stride_tricks.sliding_window_view(sig, (w, len(FEATURES)))[:, 0]
+    win = np.lib.stride_tricks.sliding_window_view(sig, (w, len(model.features)))[:, 0]
     flat = win.reshape(win.shape[0], -1)
     finite = np.isfinite(flat).all(axis=1)
     out = np.empty(flat.shape[0], dtype=np.int8)
@@ -263,6 +369,25 @@ class TrialResult:
     raw_accuracy: float
     processed_accuracy: float
     delays_ms: dict[str, float | None | bool]
+    events: TrialEvents | None = None
+
+
+def _delay_block(events: Sequence[TrialEvents]) -> dict[str, DelayStats]:
+    out = {}
+    for name, _ in TRANSITIONS:
+        values: list[float | None] = []
+        for e in events:
+            d = e.delays_ms[name]
+            if d is False:
+                continue
+            if d is None:
+                if e.missed[name]:
+                    values.append(None)
+                continue  # entered early and stayed: an early detection, no delay
+            assert not isinstance(d, bool)
+            values.append(float(d))
+        out[name] = delay_stats(values, sum(e.early[name] for e in events))
+    return out
 
 
 @dataclass
@@ -275,10 +400,19 @@ class Evaluation:
     trials: list[TrialResult] = field(default_factory=list)
     raw_labels: list[np.ndarray] = field(default_factory=list, repr=False)
     processed_labels: list[np.ndarray] = field(default_factory=list, repr=False)
+    events: EventStats | None = None
+    events_by_condition: dict[str, EventStats] = field(default_factory=dict)
+
+    @property
+    def delay_ms_median(self) -> float | None:
+        """The larger of the two transitions' median delays (the goal holds for both), ms."""
+        meds = [s.median for s in self.delays.values() if s.median is not None]
+        return max(meds) if meds else None
 
     def to_json(self) -> dict[str, Any]:
         """{"raw": {"overall": M, "by_condition": {...}}, "processed": {...},
-        "delay_ms": {"driving": D, "contact": D}}."""
+        "delay_ms": {"driving": D, "contact": D}, "events": {"false_transitions_per_trial": X,
+        "early_detections": N, ..., "by_condition": {...}}}."""
 
         def block(m: dict[str, ClassMetrics]) -> dict[str, Any]:
             return {
@@ -286,10 +420,15 @@ class Evaluation:
                 "by_condition": {k: v.to_dict() for k, v in m.items() if k != "overall"},
             }
 
+        events = self.events or event_stats([])
         return {
             "raw": block(self.raw),
             "processed": block(self.processed),
             "delay_ms": {k: v.to_dict() for k, v in self.delays.items()},
+            "events": {
+                **events.to_dict(),
+                "by_condition": {k: v.to_dict() for k, v in self.events_by_condition.items()},
+            },
         }
 
 
@@ -311,10 +450,7 @@ def evaluate(
     parts: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
         c: [] for c in ["overall", *conds]
     }
-    delays: dict[str, list[float | None]] = {"driving": [], "contact": []}
-    by_cond: dict[str, dict[str, list[float | None]]] = {
-        c: {"driving": [], "contact": []} for c in conds
-    }
+    events: dict[str, list[TrialEvents]] = {c: [] for c in conds}
     results = []
     for t, raw, proc in zip(trials, raws, procs, strict=True):
         end = len(t.records) if whole_trial else t.end
@@ -323,13 +459,8 @@ def evaluate(
         item = (truth[known], raw[:end][known], proc[:end][known])
         parts["overall"].append(item)
         parts[t.condition].append(item)
-        d = transition_delays(t.labels, proc, t.rate_hz)
-        for name in delays:
-            value = d[name]
-            if value is not False:
-                assert not isinstance(value, bool)
-                delays[name].append(value)
-                by_cond[t.condition][name].append(value)
+        ev = transition_events(t.labels, proc, t.rate_hz, end)
+        events[t.condition].append(ev)
         n = int(known.sum())
         results.append(
             TrialResult(
@@ -338,7 +469,8 @@ def evaluate(
                 samples=n,
                 raw_accuracy=float((item[0] == item[1]).mean()) if n else 0.0,
                 processed_accuracy=float((item[0] == item[2]).mean()) if n else 0.0,
-                delays_ms=d,
+                delays_ms=ev.delays_ms,
+                events=ev,
             )
         )
 
@@ -350,17 +482,18 @@ def evaluate(
             for c, items in parts.items()
         }
 
+    every = [e for c in conds for e in events[c]]
     return Evaluation(
         source=source,
         raw=metrics(1),
         processed=metrics(2),
-        delays={k: delay_stats(v) for k, v in delays.items()},
-        delays_by_condition={
-            c: {k: delay_stats(v) for k, v in d.items()} for c, d in by_cond.items()
-        },
+        delays=_delay_block(every),
+        delays_by_condition={c: _delay_block(events[c]) for c in conds},
         trials=results,
         raw_labels=list(raws),
         processed_labels=procs,
+        events=event_stats(every),
+        events_by_condition={c: event_stats(events[c]) for c in conds},
     )
 
 
@@ -384,9 +517,10 @@ def format_table(ev: Evaluation) -> str:
                 cells = " ".join(f"{v * 100:6.2f}" for v in m.confusion[r])
                 lines.append(f"{head}   {short[r]:>2} {cells}")
         lines.append("")
-    lines.append("detection delay, processed label - true onset (ms)")
+    lines.append("detection delay, processed label - true onset (ms; on-time-or-late only)")
     lines.append(
-        f"{'condition':>10} {'transition':>10} {'median':>8} {'mean':>8} {'p90':>8} {'misses':>6}"
+        f"{'condition':>10} {'transition':>10} {'median':>8} {'mean':>8} {'p90':>8} "
+        f"{'misses':>6} {'early':>6}"
     )
 
     def cell(x: float | None) -> str:
@@ -396,6 +530,16 @@ def format_table(ev: Evaluation) -> str:
     for cond, stats in rows:
         for name, s in stats.items():
             lines.append(
-                f"{cond:>10} {name:>10} {cell(s.median)} {cell(s.mean)} {cell(s.p90)} {s.misses:6d}"
+                f"{cond:>10} {name:>10} {cell(s.median)} {cell(s.mean)} {cell(s.p90)} "
+                f"{s.misses:6d} {s.early:6d}"
             )
+    lines.append("")
+    lines.append("events: false transitions per trial, early detections (false alarms)")
+    for cond, e in [("overall", ev.events), *ev.events_by_condition.items()]:
+        if e is None or not e.trials:
+            continue
+        lines.append(
+            f"{cond:>10} {e.false_transitions_per_trial or 0.0:8.3f} {e.early_detections:6d}"
+            f"   ({e.trials} trials)"
+        )
     return "\n".join(lines)

@@ -207,6 +207,7 @@ class TrainedModel:
             transform=self.dataset_config.transform,
             scale=self.dataset_config.scale_array,
             info=self.header_info(),
+            features=self.dataset_config.features,
         )
 
     def to_model(self) -> MlpModel:
@@ -246,7 +247,7 @@ def _linears(net: torch.nn.Module) -> list[torch.nn.Linear]:
 
 
 def torch_reference(model: MlpModel) -> torch.nn.Module:
-    """The model as a torch module on raw windows (B, 180) -> probabilities (B, 3), float32:
+    """The model as a torch module on raw windows (B, n_inputs) -> probabilities (B, 3), float32:
     g(x) (identity, or asinh(x / scale)), (g - mean) / std, the layers, softmax. The
     independent twin of `MlpModel.forward` (which folds the standardisation into layer 1)."""
     import torch
@@ -339,6 +340,7 @@ def fit(data: Dataset, config: TrainConfig, progress: ProgressFn | None = None) 
         torch.manual_seed(config.seed)
         rng = np.random.default_rng(config.seed)
         aug = config.augment
+        cols = data.config.columns  # the augmentation draws all three features' factors
         n_in = data.config.window * data.mean.size
         net = build_network(n_in, config.hidden, config.layers, config.dropout)
         kernels = [m.weight for m in _linears(net)]
@@ -356,7 +358,12 @@ def fit(data: Dataset, config: TrainConfig, progress: ProgressFn | None = None) 
             for b in range(batches):
                 idx = order[b * config.batch_size : (b + 1) * config.batch_size]
                 gains = aug.gains(rng, data.train.labels[idx]) if aug.active else None
-                xb, yb = data.train.batch(idx, gains, aug.offsets(rng, len(idx)))
+                offsets = aug.offsets(rng, len(idx))
+                xb, yb = data.train.batch(
+                    idx,
+                    None if gains is None else gains[:, cols],
+                    None if offsets is None else offsets[:, cols],
+                )
                 x = torch.from_numpy(xb)
                 y = torch.from_numpy(yb)
                 logits = net(x)

@@ -4,8 +4,10 @@ Cases, for B = 1 (one real trial) and B = 144 (a simulated study in one batch), 
 B = 1 on Python scalars ("(scalar)": what the controller process runs, controller.xp):
 IOAC; FOAC with its whole memory in use (4 s) at 500 Hz and 1 kHz, alpha constant (0.85) and
 alpha changing every step; the subtask processor; the adaptation policy (C3 rows, labels
-cycling so the ramps always move); safety; the whole ControlLoop.step with the oracle source
-(C3 rows for B = 1, C1/C2/C3 thirds for B = 144, truth cycling Idle/Driving/Contact).
+cycling so the ramps always move); safety; the rule baseline's source (the tuned RulesSource
+on forces cycling through Idle, a grip and a push); the whole ControlLoop.step with the oracle
+source (C3 rows for B = 1, C1/C2/C3 thirds for B = 144, truth cycling Idle/Driving/Contact),
+and for B = 1 on scalars with the rules source too.
 
     phrilab bench step
     phrilab bench step --steps 5000 --json
@@ -78,7 +80,7 @@ def _cases(batch: int, rate: float, cfg: StepBenchConfig) -> list[tuple[str, lis
     from controller.loop import ControlLoop, LoopConfig
     from controller.processor import SubtaskProcessor
     from controller.safety import Safety
-    from controller.sources import Observation, OracleSource
+    from controller.sources import Observation, OracleSource, RulesSource
 
     rng = np.random.default_rng(0)
     f = rng.normal(0.0, 10.0, (4096, batch))
@@ -130,6 +132,19 @@ def _cases(batch: int, rate: float, cfg: StepBenchConfig) -> list[tuple[str, lis
         return out
 
     # rate-independent costs, once
+    grip = np.where(code == 0, 0.0, np.where(code == 1, 3.0, 30.0))
+    env = np.where(code == 2, 20.0, 0.0)
+    rule_obs = [
+        Observation(
+            t_s=np.zeros(batch),
+            x_m=np.full(batch, 0.1),
+            v_mps=np.full(batch, 0.02 * (code[k] == 1)),
+            f_int_n=grip[k] - env[k] + 0.1 * force(k),
+            f_h_n=grip[k] + 0.1 * force(k),
+            truth=np.full(batch, -1),
+        )
+        for k in range(period)
+    ]
     ioac = IntegerOrderAdmittance(batch, rate)
     out.append(("ioac", _time(lambda k: ioac.step(force(k), m, b), cfg)))
     labels = np.repeat((np.arange(4096) // 100 % 3)[:, None], batch, axis=1).astype(np.int8)
@@ -140,6 +155,8 @@ def _cases(batch: int, rate: float, cfg: StepBenchConfig) -> list[tuple[str, lis
     policy = AdaptationPolicy([lib["C3"]] * batch, rate)
     x = np.zeros(batch)
     out.append(("adaptation", _time(lambda k: policy.step(labels[k % 4096], x), cfg)))
+    rules = RulesSource(batch, rate)
+    out.append(("rules", _time(lambda k: rules.update(rule_obs[k % period]), cfg)))
     safety = Safety(batch, rate)
     xs, vs, zeros = np.full(batch, 0.1), np.zeros(batch), np.zeros(batch)
     v_adm = f * 1e-3
@@ -159,7 +176,7 @@ def _scalar_cases(rate: float, cfg: StepBenchConfig) -> list[tuple[str, list[int
     from controller.loop import ControlLoop, LoopConfig
     from controller.processor import SubtaskProcessor
     from controller.safety import Safety
-    from controller.sources import Observation, OracleSource
+    from controller.sources import Observation, OracleSource, RulesSource
     from controller.xp import SCALAR
 
     rng = np.random.default_rng(0)
@@ -179,6 +196,25 @@ def _scalar_cases(rate: float, cfg: StepBenchConfig) -> list[tuple[str, list[int
         for k in range(period)
     ]
     out.append(("loop (scalar)", _time(lambda k: loop.step(obs[k % period]), cfg)))
+    # the rules on forces cycling through Idle, a 3 N grip and a 30 N push (20 N workpiece)
+    grip = [(0.0, 3.0, 30.0)[c] for c in code]
+    env = [(0.0, 0.0, 20.0)[c] for c in code]
+    rule_obs = [
+        Observation(
+            t_s=0.0,
+            x_m=0.1,
+            v_mps=0.02 if code[k] == 1 else 0.0,
+            f_int_n=grip[k] - env[k] + 0.01 * f[k % 4096],
+            f_h_n=grip[k] + 0.01 * f[k % 4096],
+            truth=-1,
+        )
+        for k in range(period)
+    ]
+    rules = RulesSource(1, rate)
+    out.append(("rules (scalar)", _time(lambda k: rules.update(rule_obs[k % period]), cfg)))
+    loop = ControlLoop(LoopConfig(rate_hz=rate), [lib["C3"]], RulesSource(1, rate), scalar=True)
+    loop.start_trials(np.arange(1), np.full(1, 0.1), np.full(1, 0.3), homed=True)
+    out.append(("loop rules (scalar)", _time(lambda k: loop.step(rule_obs[k % period]), cfg)))
     if rate != 500.0:
         return out
     labels = [int(v) for v in np.arange(4096) // 100 % 3]

@@ -1,7 +1,8 @@
 """The subtask classifier in the controller: the model file, its validation, numpy inference.
 
 The network (paper Sec. 2.5): the last `window` samples of (v, F_int, F_h), oldest first and
-flattened time-major (the (60, 3) window of `SignalWindow.view()` -> 180 inputs), normalised per
+flattened time-major (the (60, 3) window of `SignalWindow.view()` -> 180 inputs; a model may use
+a subset of the features, named in its header, for the paper's feature ablation), normalised per
 feature with the training statistics, then 5 hidden layers of 75 ReLU units and a softmax over
 (Idle, Driving, Contact). Trained with torch (`analysis.training`), run here with numpy only.
 
@@ -73,12 +74,14 @@ def encode_model(
     transform: str = "standard",
     scale: np.ndarray | None = None,
     info: dict[str, Any] | None = None,
+    features: tuple[str, ...] = FEATURES,
 ) -> bytes:
     """The bytes of a model file.
 
     kernels[i]: (in_i, out_i) float32 (Keras layout: y = x W + b); biases[i]: (out_i,).
-    mean, std: (3,) per-feature statistics in FEATURES order, of the transformed features
-    (see `feature_transform`). `info` goes into the header
+    features: the window's features, a subset of FEATURES in FEATURES order.
+    mean, std: one per feature, of the transformed features (see `feature_transform`).
+    `info` goes into the header
     as is (training fingerprint, hyper-parameters, validation metrics, ...); it must be
     JSON-serialisable without NaN.
     """
@@ -107,7 +110,7 @@ def encode_model(
     data = b"".join(blobs)
     header = {
         "format": FORMAT_NAME,
-        "features": list(FEATURES),
+        "features": list(features),
         "window": int(window),
         "rate_hz": float(rate_hz),
         "classes": list(NAMES),
@@ -200,11 +203,14 @@ def _get(header: dict[str, Any], key: str, kind: type | tuple[type, ...], name: 
 def _build(
     header: dict[str, Any], blob: memoryview, name: str, sha256: str, rate_hz: float | None
 ) -> MlpModel:
-    features = _get(header, "features", list, name)
-    if tuple(features) != FEATURES:
+    listed = _get(header, "features", list, name)
+    features = tuple(f for f in FEATURES if f in listed)
+    if tuple(listed) != features or not features:
         raise InputError(
-            f"{name}: model features {features} differ from the controller's {list(FEATURES)}"
+            f"{name}: model features {listed} are not a subset of the controller's "
+            f"{list(FEATURES)} in that order"
         )
+    n_feat = len(features)
     classes = _get(header, "classes", list, name)
     if tuple(classes) != NAMES:
         raise InputError(f"{name}: model classes {classes} differ from {list(NAMES)}")
@@ -226,7 +232,7 @@ def _build(
         std = np.array(norm["std"], dtype=float)
     except (KeyError, TypeError, ValueError):
         raise InputError(f"{name}: normalisation statistics are malformed") from None
-    if mean.shape != (len(FEATURES),) or std.shape != (len(FEATURES),):
+    if mean.shape != (n_feat,) or std.shape != (n_feat,):
         raise InputError(f"{name}: normalisation needs one mean and std per feature")
     if not (np.isfinite(mean).all() and np.isfinite(std).all() and (std > 0).all()):
         raise InputError(f"{name}: normalisation statistics must be finite with std > 0")
@@ -237,7 +243,7 @@ def _build(
             scale = np.array(norm["scale"], dtype=float)
         except (KeyError, TypeError, ValueError):
             raise InputError(f"{name}: the asinh transform needs a scale per feature") from None
-        if scale.shape != (len(FEATURES),) or not (np.isfinite(scale).all() and (scale > 0).all()):
+        if scale.shape != (n_feat,) or not (np.isfinite(scale).all() and (scale > 0).all()):
             raise InputError(f"{name}: the asinh transform needs a finite scale > 0 per feature")
     elif transform != "standard":
         raise InputError(f"{name}: unknown feature transform {transform!r} (standard, asinh)")
@@ -254,7 +260,7 @@ def _build(
     if not layers or len(arrays) != 2 * len(layers):
         raise InputError(f"{name}: layer list and weight arrays do not match")
     kernels, biases = [], []
-    width = window * len(FEATURES)
+    width = window * n_feat
     for i, layer in enumerate(layers):
         if not isinstance(layer, dict):
             raise InputError(f"{name}: layer {i} is malformed")
@@ -264,7 +270,7 @@ def _build(
         n_in, n_out = layer.get("in"), layer.get("out")
         if n_in != width:
             given = (
-                f"a {window}-sample window of {len(FEATURES)} features gives {width}"
+                f"a {window}-sample window of {n_feat} features gives {width}"
                 if i == 0
                 else f"the previous layer gives {width}"
             )
@@ -291,6 +297,7 @@ def _build(
         scale=scale,
         sha256=sha256,
         name=name,
+        features=features,
     )
 
 
@@ -314,9 +321,9 @@ TRANSFORMS: Final = ("standard", "asinh")
 
 
 def feature_transform(x: np.ndarray, transform: str, scale: np.ndarray | None) -> np.ndarray:
-    """g(x) per feature (last axis = FEATURES): identity ("standard"), or asinh(x / scale),
-    linear below the scale and logarithmic above it, so a 0.3 N tremor and a 40 N push both
-    stay visible after standardising."""
+    """g(x) per feature (last axis = the model's features): identity ("standard"), or
+    asinh(x / scale), linear below the scale and logarithmic above it, so a 0.3 N tremor and a
+    40 N push both stay visible after standardising."""
     if transform == "standard":
         return np.asarray(x, dtype=np.float64)
     if transform == "asinh" and scale is not None:
@@ -331,22 +338,23 @@ class MlpModel:
     header: dict[str, Any]
     kernels: tuple[np.ndarray, ...]
     biases: tuple[np.ndarray, ...]
-    mean: np.ndarray  # (3,) per feature (of the transformed feature), FEATURES order
-    std: np.ndarray  # (3,)
+    mean: np.ndarray  # (n_features,) per feature (of the transformed feature), features order
+    std: np.ndarray  # (n_features,)
     window: int  # samples per window
     rate_hz: float  # sample rate it was trained at
     sha256: str  # of the whole file, hex
     name: str = "model"
     transform: str = "standard"  # feature transform before standardising (feature_transform)
-    scale: np.ndarray | None = None  # (3,) asinh scale per feature
+    scale: np.ndarray | None = None  # (n_features,) asinh scale per feature
+    features: tuple[str, ...] = FEATURES  # the window's features, a subset of FEATURES
     tables: tuple[np.ndarray, ...] = field(init=False, repr=False)
     """Per layer, (in + 1, out) float64: the kernel with its bias as the last row; the first
     folds the standardisation (g(x) - mean) / std in."""
     inv_scale: np.ndarray | None = field(init=False, repr=False)
-    """(window * 3,) 1 / scale, time-major, for the asinh transform; None for standard."""
+    """(window * n_features,) 1 / scale, time-major, for the asinh transform; None for standard."""
 
     def __post_init__(self) -> None:
-        n_feat = len(FEATURES)
+        n_feat = len(self.features)
         inv = np.tile(1.0 / self.std, self.window)  # time-major: feature fastest
         mu = np.tile(self.mean, self.window)
         tables = []
@@ -364,7 +372,7 @@ class MlpModel:
 
     @property
     def n_inputs(self) -> int:
-        return self.window * len(FEATURES)
+        return self.window * len(self.features)
 
     @property
     def fingerprint(self) -> str | None:
@@ -379,10 +387,12 @@ class MlpModel:
             "window": self.window,
             "rate_hz": self.rate_hz,
             "fingerprint": self.fingerprint,
+            "features": list(self.features),
         }
 
     def forward(self, x: np.ndarray, *, batch_invariant: bool = False) -> np.ndarray:
-        """Class probabilities (B, 3) float64 for raw (un-normalised) windows x (B, 180).
+        """Class probabilities (B, 3) float64 for raw (un-normalised) windows x (B, n_inputs),
+        time-major over the model's features.
 
         `batch_invariant`: every row's result is bit-for-bit what it is alone (blocked path).
         """
@@ -393,7 +403,7 @@ class MlpModel:
         return runner.run(x).copy()
 
     def predict(self, windows: np.ndarray, *, batch_invariant: bool = False) -> np.ndarray:
-        """Raw labels (B,) int8 for windows (B, window, 3)."""
+        """Raw labels (B,) int8 for windows (B, window, n_features)."""
         w = np.asarray(windows)
         probs = self.forward(w.reshape(w.shape[0], -1), batch_invariant=batch_invariant)
         return np.argmax(probs, axis=1).astype(np.int8)
@@ -531,7 +541,8 @@ class MlpSource(SubtaskSource):
         super().__init__(batch)
         self.model = model
         self.batch_invariant = bool(batch_invariant)
-        self.window = SignalWindow(batch, model.window)
+        self.window = SignalWindow(batch, model.window, model.features)
+        self._features = model.features
         self._runner = _Runner(model, batch, blocked=self.batch_invariant)
         self._bad_left = np.zeros(batch, dtype=np.int64)  # cycles until a bad sample leaves
         self._single = batch == 1
@@ -545,7 +556,9 @@ class MlpSource(SubtaskSource):
         if self._single:
             self._update_one(obs)
             return
-        fresh_bad = ~(np.isfinite(obs.v_mps) & np.isfinite(obs.f_int_n) & np.isfinite(obs.f_h_n))
+        fresh_bad = np.zeros(self.raw.size, dtype=bool)
+        for name in self._features:
+            fresh_bad |= ~np.isfinite(getattr(obs, name))
         bad_left = self._bad_left
         if fresh_bad.any():
             bad_left[fresh_bad] = self.window.length
@@ -554,12 +567,9 @@ class MlpSource(SubtaskSource):
 
     def _update_one(self, obs: Observation) -> None:
         # Scalars through math: a handful of numpy calls less on the real-time path.
-        if not (
-            math.isfinite(_one(obs.v_mps))
-            and math.isfinite(_one(obs.f_int_n))
-            and math.isfinite(_one(obs.f_h_n))
-        ):
-            self._bad_left[0] = self.window.length
+        for name in self._features:
+            if not math.isfinite(_one(getattr(obs, name))):
+                self._bad_left[0] = self.window.length
         self._ran = False
         left = int(self._bad_left[0])
         if left > 0:

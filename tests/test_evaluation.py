@@ -11,12 +11,14 @@ from analysis.evaluation import (
     classification_metrics,
     delay_stats,
     evaluate,
+    event_stats,
     mlp_labeller,
     mlp_raw_labels,
     process,
     recorded_labeller,
     source_labeller,
     transition_delays,
+    transition_events,
 )
 from controller.loop import LoopConfig
 from controller.mlp import MlpModel, MlpSource, encode_model, model_from_bytes
@@ -81,16 +83,90 @@ def test_delays_and_misses() -> None:
     proc = np.array([IDLE] * 130 + [DRIVING] * 210 + [CONTACT] * 160, dtype=np.int8)
     assert transition_delays(truth, proc, RATE) == {"driving": 60.0, "contact": 80.0}
     early = np.array([IDLE] * 90 + [CONTACT] * 410, dtype=np.int8)  # jumps straight to Contact
-    assert transition_delays(truth, early, RATE) == {"driving": -20.0, "contact": -420.0}
+    # Early and stayed: no delay (not a negative one), and not a miss either.
+    assert transition_delays(truth, early, RATE) == {"driving": None, "contact": None}
+    ev = transition_events(truth, early, RATE)
+    assert ev.early == {"driving": 1, "contact": 1}
+    assert ev.missed == {"driving": False, "contact": False}
+    assert (ev.changes, ev.false_transitions) == (1, 1)
     never = np.full(500, IDLE, dtype=np.int8)
     assert transition_delays(truth, never, RATE) == {"driving": None, "contact": None}
+    assert transition_events(truth, never, RATE).missed == {"driving": True, "contact": True}
     no_contact = truth.copy()
     no_contact[no_contact == CONTACT] = DRIVING
     assert transition_delays(no_contact, proc, RATE)["contact"] is False
     s = delay_stats([10.0, 20.0, 30.0, 40.0, None])
     assert (s.median, s.mean, s.misses, s.n) == (25.0, 25.0, 1, 4)
     assert s.p90 == pytest.approx(37.0)  # linear interpolation between 30 and 40
-    assert delay_stats([None]).to_dict() == {"median": None, "mean": None, "p90": None, "misses": 1}
+    assert delay_stats([None]).to_dict() == {
+        "median": None,
+        "mean": None,
+        "p90": None,
+        "misses": 1,
+        "n": 0,
+        "early": 0,
+    }
+
+
+def _runs(*pieces: tuple[int, int]) -> np.ndarray:
+    """Labels from (label, samples) runs."""
+    return np.concatenate([np.full(n, code, dtype=np.int8) for code, n in pieces])
+
+
+def test_events_of_a_hand_made_trial() -> None:
+    # Truth: Driving from sample 100, Contact from 300 (2 ms per sample at 500 Hz).
+    truth = _runs((IDLE, 100), (DRIVING, 200), (CONTACT, 200))
+    proc = _runs(
+        (IDLE, 50),
+        (DRIVING, 60),  # 50: Driving 100 ms early (a resting hand): a false alarm
+        (IDLE, 40),  # 110: back to Idle: false
+        (DRIVING, 140),  # 150: the Driving detection, 50 samples = 100 ms late
+        (CONTACT, 30),  # 290: Contact 20 ms early: a false alarm
+        (DRIVING, 30),  # 320: back to Driving: false
+        (CONTACT, 150),  # 350: the Contact detection, 100 ms late
+    )
+    ev = transition_events(truth, proc, RATE)
+    assert ev.delays_ms == {"driving": 100.0, "contact": 100.0}
+    assert ev.early == {"driving": 1, "contact": 1}
+    assert ev.missed == {"driving": False, "contact": False}
+    assert (ev.changes, ev.false_transitions) == (6, 4)
+    # Changes after the counted part (RETRACT at sample 400) are not counted; detections still
+    # are searched over the whole recording.
+    tail = np.concatenate([proc[:400], _runs((DRIVING, 50), (CONTACT, 50))])
+    ev = transition_events(np.concatenate([truth[:400], _runs((CONTACT, 100))]), tail, RATE, 400)
+    assert (ev.changes, ev.false_transitions) == (6, 4)
+    # A detection exactly at the onset is on time: delay 0, no false alarm.
+    exact = _runs((IDLE, 100), (DRIVING, 200), (CONTACT, 200))
+    ev = transition_events(truth, exact, RATE)
+    assert ev.delays_ms == {"driving": 0.0, "contact": 0.0}
+    assert (ev.early, ev.false_transitions) == ({"driving": 0, "contact": 0}, 0)
+    # Idle straight to Contact after the Contact onset detects both transitions in one change.
+    late = _runs((IDLE, 320), (CONTACT, 180))
+    ev = transition_events(truth, late, RATE)
+    assert ev.delays_ms == {"driving": 440.0, "contact": 40.0}
+    assert (ev.changes, ev.false_transitions) == (1, 0)
+    # A trial that never drives has nothing to detect: every change is false.
+    idle = _runs((IDLE, 500))
+    ev = transition_events(idle, proc, RATE)
+    assert ev.delays_ms == {"driving": False, "contact": False}
+    assert (ev.changes, ev.false_transitions) == (6, 6)
+
+
+def test_event_stats_in_the_evaluation() -> None:
+    truth = _runs((IDLE, 100), (DRIVING, 200), (CONTACT, 200))
+    procs = [
+        _runs((IDLE, 50), (DRIVING, 250), (CONTACT, 200)),  # early Driving that stays
+        _runs((IDLE, 130), (DRIVING, 200), (CONTACT, 170)),  # clean: 60 and 60 ms
+    ]
+    events = [transition_events(truth, p, RATE) for p in procs]
+    st = event_stats(events)
+    assert st.to_dict() == {
+        "false_transitions_per_trial": 0.5,
+        "early_detections": 1,
+        "false_transitions": 1,
+        "trials": 2,
+        "early": {"driving": 1, "contact": 0},
+    }
 
 
 def random_model() -> MlpModel:
@@ -162,11 +238,13 @@ def test_evaluation_json_layout_and_per_condition_numbers() -> None:
     trials = loop_trials(RulesSource(3, RATE))
     ev = evaluate(trials, recorded_labeller, source="recorded")
     out = ev.to_json()
-    assert out.keys() == {"raw", "processed", "delay_ms"}
+    assert out.keys() == {"raw", "processed", "delay_ms", "events"}
+    assert {"false_transitions_per_trial", "early_detections"} <= out["events"].keys()
+    assert out["events"]["trials"] == 3
     assert out["raw"].keys() == {"overall", "by_condition"}
     assert out["processed"]["by_condition"].keys() == {"C1", "C2", "C3"}
     assert out["delay_ms"].keys() == {"driving", "contact"}
-    assert out["delay_ms"]["contact"].keys() == {"median", "mean", "p90", "misses"}
+    assert {"median", "mean", "p90", "misses", "early"} <= out["delay_ms"]["contact"].keys()
     t = trials[1]
     part = slice(0, t.end)
     want = classification_metrics(t.labels[part], t.records["raw_label"][part])

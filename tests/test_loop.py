@@ -313,6 +313,9 @@ def test_bench_step_json(capsys: pytest.CaptureFixture[str]) -> None:
         "adaptation",
         "safety",
         "loop",
+        "rules",
+        "rules (scalar)",
+        "loop rules (scalar)",
     } <= names
     for c in data["cases"]:
         assert c["batch"] in (1, 144) and c["rate_hz"] in (500.0, 1000.0)

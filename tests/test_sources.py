@@ -12,8 +12,8 @@ from controller.sources import (
     FEATURES,
     Observation,
     OracleSource,
+    RuleParams,
     RulesSource,
-    RuleThresholds,
     SignalWindow,
 )
 from controller.subtask import CONTACT, DRIVING, IDLE
@@ -57,45 +57,64 @@ def test_oracle_is_one_hot_ground_truth() -> None:
 RATE = 500.0
 
 
-def _ema_samples_to_cross(step: float, threshold: float, smooth_s: float) -> int:
-    """Samples until an exponential smoother fed a step of `step` exceeds `threshold`:
-    s_n = step (1 - (1 - k)^n) with k = 1 - exp(-T / tau)."""
-    k = 1.0 - math.exp(-1.0 / (RATE * smooth_s))
-    return math.floor(math.log(1.0 - threshold / step) / math.log(1.0 - k)) + 1
+# The shape of the previous fixed baseline: no spread cue, a speed cue, 40 ms windows.
+STEP_RULE = RuleParams(
+    contact_window_s=0.04,
+    contact_on_n=5.0,
+    contact_off_n=5.0,
+    grip_window_s=0.04,
+    grip_on_n=2.0,
+    grip_off_n=2.0,
+    spread_n=None,
+    moving_mps=0.01,
+)
 
 
 @pytest.mark.parametrize(
-    "v, f_int, f_h, label, threshold",
+    "v, f_int, f_h, label",
     [
-        (0.0, 0.0, 0.0, IDLE, None),
-        (0.0, 0.5, 0.5, IDLE, None),  # a light touch below the grip force
-        (0.0, 6.0, 6.0, DRIVING, ("f_h", 2.0)),  # grip: |F_h| > 2 N
-        (-0.05, 0.0, 0.0, DRIVING, ("v", 0.01)),  # moving: |v| > 10 mm/s
-        (0.0, -6.0, -6.0, DRIVING, ("f_h", 2.0)),  # pulling back counts as driving
-        (0.002, 10.0, 40.0, CONTACT, ("sep", 5.0)),  # F_h - F_int > 5 N: the workpiece resists
+        (0.0, 0.0, 0.0, IDLE),
+        (0.0, 0.5, 0.5, IDLE),  # a light touch below the grip force
+        (0.0, 6.0, 6.0, DRIVING),  # grip: |F_h| > 2 N
+        (-0.05, 0.0, 0.0, DRIVING),  # moving: |v| > 10 mm/s
+        (0.0, -6.0, -6.0, DRIVING),  # pulling back counts as driving
+        (0.002, 10.0, 40.0, CONTACT),  # F_h - F_int > 5 N: the workpiece resists
     ],
 )
-def test_rules_thresholds_on_synthetic_steps(
-    v: float, f_int: float, f_h: float, label: int, threshold: tuple[str, float] | None
-) -> None:
-    th = RuleThresholds()
-    src = RulesSource(1, RATE, th)
+def test_rules_on_constant_inputs(v: float, f_int: float, f_h: float, label: int) -> None:
+    src = RulesSource(1, RATE, STEP_RULE)
     out = []
-    for _ in range(200):  # 0.4 s = 20 smoothing time constants
+    for _ in range(100):
         src.update(obs(v=v, f_int=f_int, f_h=f_h))
         out.append(int(src.raw[0]))
-    assert out[-1] == label
+    # trailing means over fewer samples at the start: a constant input is its own mean
+    assert out == [label] * 100
     assert src.valid[0]
     assert src.probs[0].tolist() == [float(c == label) for c in range(3)]
-    if threshold is not None:
-        name, level = threshold
-        step = {"f_h": abs(f_h), "v": abs(v), "sep": f_h - f_int}[name]
-        n = _ema_samples_to_cross(step, level, th.smooth_s)
-        assert out.index(label) == n - 1  # sample n (1-based) is the first over the threshold
+
+
+def test_rules_trailing_window_delays_a_step_by_half_its_length() -> None:
+    src = RulesSource(1, RATE, STEP_RULE)  # 20-sample windows at 500 Hz
+    for _ in range(50):
+        src.update(obs())
+    out = []
+    for _ in range(30):  # a 4 N grip: the 20-sample mean passes 2 N after 11 samples
+        src.update(obs(f_int=4.0, f_h=4.0))
+        out.append(int(src.raw[0]))
+    assert out.index(DRIVING) == 10 and out[10:] == [DRIVING] * 20
+
+
+def test_rules_spread_cue_sees_tremor_without_a_mean_force() -> None:
+    p = RuleParams(spread_window_s=0.1, spread_n=0.2, grip_on_n=5.0, grip_off_n=5.0)
+    src = RulesSource(2, RATE, p)
+    for k in range(200):  # row 1: a 0.5 N 10 Hz tremor around 0 N
+        tremor = 0.5 * math.sin(2 * math.pi * 10 * k / RATE)
+        src.update(obs(2, f_int=[0.0, tremor], f_h=[0.0, tremor]))
+    assert src.raw.tolist() == [IDLE, DRIVING]
 
 
 def test_rules_batched_rows_and_reset() -> None:
-    src = RulesSource(3, RATE)
+    src = RulesSource(3, RATE, STEP_RULE)
     for _ in range(100):
         src.update(obs(3, v=[0.0, 0.05, 0.0], f_int=[0.0, 3.0, 10.0], f_h=[0.0, 3.0, 40.0]))
     assert src.raw.tolist() == [IDLE, DRIVING, CONTACT]
@@ -113,13 +132,11 @@ def test_rules_non_finite_input_is_invalid() -> None:
     assert not src.valid[0]
 
 
-def test_rule_thresholds_are_validated() -> None:
-    with pytest.raises(InputError, match="grip_n"):
-        RuleThresholds(grip_n=0.0)
-    with pytest.raises(InputError, match="smooth_s"):
-        RuleThresholds(smooth_s=float("nan"))
-    d = RulesSource(1, RATE, RuleThresholds(separation_n=8.0)).describe()
-    assert d["source"] == "rules" and d["separation_n"] == 8.0
+def test_rule_params_describe_the_source() -> None:
+    with pytest.raises(InputError, match="contact_window_s"):
+        RuleParams(contact_window_s=float("nan"))
+    d = RulesSource(1, RATE, RuleParams(contact_on_n=8.0, contact_off_n=4.0)).describe()
+    assert d["source"] == "rules" and d["contact_on_n"] == 8.0 and d["contact_off_n"] == 4.0
 
 
 def test_signal_window_is_oldest_first_across_the_wrap() -> None:

@@ -3,6 +3,7 @@
     phrilab train --data studies/training --out model.phm --seed 1
     phrilab train --data sqlite:///phrilab.db --out model.phm --split-by participant
     phrilab train --data studies/training --out quick.phm --epochs 5 --stride 20
+    phrilab train --data studies/training --out no-fh.phm --features v,f_int   # ablation
 
 Defaults: the paper's network and optimiser, with the documented departures (windows every 5
 samples, asinh features, augmentation, early stopping; `--paper` undoes them; see
@@ -22,6 +23,7 @@ from controller.errors import InputError
 
 def configure(parser: argparse.ArgumentParser) -> None:
     from analysis.training import TrainConfig
+    from controller.sources import FEATURE_NAMES
 
     d = TrainConfig()
     ds = d.dataset
@@ -52,6 +54,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=d.threads, help="torch threads")
     parser.add_argument(
         "--whole-trial", action="store_true", help="train on the retract too (default: to RETRACT)"
+    )
+    parser.add_argument(
+        "--features",
+        default=",".join(FEATURE_NAMES),
+        metavar="v,f_int,f_h",
+        help="the window's features, a subset (the paper's ablation; %(default)s)",
     )
     parser.add_argument(
         "--transform",
@@ -142,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         paper_config,
         save_model,
     )
+    from controller.sources import parse_features
 
     out = Path(args.out)
     if out.exists():
@@ -171,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.split_seed,
         whole_trial=args.whole_trial,
         transform=args.transform,
+        features=parse_features(args.features),
     )
     augment = AugmentConfig(
         v_gain=(args.v_gain[0], args.v_gain[1]),
