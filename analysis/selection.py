@@ -61,38 +61,36 @@ def selection_split(
     return split_participants(cached_trials(selection_spec(seed), cache, jobs=jobs))
 
 
+BUDGET_STRIDE = 10
+"""Windows every 20 ms for the candidates: a loaded 2-core machine trains them all in an hour."""
+BUDGET_EPOCHS = 40
+BUDGET_PATIENCE = 5
+
+
 def _config(
     transform: str,
     *,
     v_gain: tuple[float, float] = (1.0, 1.0),
     flip: float = 0.0,
     f_offset_n: float = 0.0,
-    stride: int = 5,
-    patience: int = 10,
-    epochs: int = 80,
 ) -> TrainConfig:
     return TrainConfig(
-        epochs=epochs,
-        patience=patience,
-        dataset=DatasetConfig(stride=stride, transform=transform),
+        epochs=BUDGET_EPOCHS,
+        patience=BUDGET_PATIENCE,
+        dataset=DatasetConfig(stride=BUDGET_STRIDE, transform=transform),
         augment=AugmentConfig(v_gain=v_gain, flip=flip, f_offset_n=f_offset_n),
     )
 
 
 CANDIDATES: dict[str, TrainConfig] = {
-    # The paper's network and features at the compute budget (windows every 10 ms, early stop).
+    # The paper's features, standardised (no transform, no augmentation) at the budget.
     "standard": _config("standard"),
     # asinh: sub-newton forces (a resting hand, a light grip) stay visible beside a 40 N push.
     "asinh": _config("asinh"),
     # Driving backwards (a correction, pulling the robot back) is still Driving.
     "asinh+flip": _config("asinh", flip=0.5),
     # The sensors' bias: a tare residue (0.15 N sd) and its drift over a trial.
-    "asinh+offset": _config("asinh", f_offset_n=0.3),
     "asinh+flip+offset": _config("asinh", flip=0.5, f_offset_n=0.3),
-    # v = F / b: the admittance differs between controllers (T1-T3 span b 711-2250, x3.2);
-    # a gain on v over that span (log-uniform 1/1.8-1.8) makes the velocity's scale less
-    # telling.
-    "asinh+vgain": _config("asinh", v_gain=(1 / 1.8, 1.8)),
     # The configuration shipped before this protocol (chosen on a testing-domain study).
     "asinh+vgain1-4+flip": _config("asinh", v_gain=(1.0, 4.0), flip=0.5),
 }

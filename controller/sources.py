@@ -17,6 +17,7 @@ import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -221,17 +222,32 @@ RULES_FILE = "data/rules.json"
 """The tuned rule parameters, in the controller package (written by benchmarks/tune_rules.py)."""
 
 
+def rule_params_from_text(text: str, where: str) -> RuleParams:
+    """The "params" of a rules file's JSON text (format phrilab-rules); errors name `where`."""
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{where}: not valid JSON: {exc}") from None
+    if not isinstance(raw, dict) or raw.get("format") != "phrilab-rules":
+        raise InputError(f'{where}: expected an object with "format": "phrilab-rules"')
+    return RuleParams.from_dict(raw.get("params"), where)
+
+
+def load_rule_params(path: str | Path) -> RuleParams:
+    """The rule parameters of a rules file (as controller/data/rules.json)."""
+    p = Path(path)
+    try:
+        text = p.read_text("utf-8")
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read the rules file: {exc.strerror}") from None
+    return rule_params_from_text(text, str(p))
+
+
 @functools.cache
 def tuned_rule_params() -> RuleParams:
     """The shipped, tuned rule parameters (controller/data/rules.json, "params")."""
     text = resources.files("controller").joinpath(RULES_FILE).read_text("utf-8")
-    try:
-        raw = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"controller/{RULES_FILE}: not valid JSON: {exc}") from None
-    if not isinstance(raw, dict):
-        raise InputError(f"controller/{RULES_FILE}: expected an object")
-    return RuleParams.from_dict(raw.get("params"), f"controller/{RULES_FILE}")
+    return rule_params_from_text(text, f"controller/{RULES_FILE}")
 
 
 class _Trailing:

@@ -5,6 +5,7 @@
     phrilab evaluate --source recorded --data studies/testing-rules
     phrilab evaluate --model model.phm --suite shift --cache /tmp/studies --json
     phrilab evaluate --source rules --suite shift --material board.json --json
+    phrilab evaluate --source rules --rules old-rules.json --data studies/testing
 
 Sources: `mlp` (the model file, run offline exactly as the loop runs it; the default when
 --model is given), `rules` (the tuned rule baseline, controller/data/rules.json), `recorded`
@@ -29,6 +30,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--source",
         choices=("mlp", "rules", "recorded"),
         help="where raw labels come from (default: mlp with --model, else an error)",
+    )
+    parser.add_argument(
+        "--rules",
+        metavar="RULES.json",
+        help="with --source rules: a rules file (default: the tuned controller/data/rules.json)",
     )
     parser.add_argument(
         "--whole-trial", action="store_true", help="count the retract too (default: to RETRACT)"
@@ -80,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("give --data DIR|URL (or --suite shift)")
     if args.suite and source == "recorded":
         raise InputError("--source recorded needs --data: the suite's studies record oracle labels")
+    if args.rules and source != "rules":
+        raise InputError(f"--rules is only used with --source rules, not {source}")
     if not args.suite and args.material:
         raise InputError("--material is an option of --suite shift")
 
@@ -92,14 +100,15 @@ def run(args: argparse.Namespace) -> int:
         source_labeller,
     )
     from controller.mlp import load_model
-    from controller.sources import RulesSource
+    from controller.sources import RulesSource, load_rule_params, tuned_rule_params
 
     labeller: Labeller
     if source == "mlp":
         model = load_model(args.model)  # the rate is checked against each trial
         labeller = mlp_labeller(model)
     elif source == "rules":
-        labeller = source_labeller(lambda b, r: RulesSource(b, r))
+        params = load_rule_params(args.rules) if args.rules else tuned_rule_params()
+        labeller = source_labeller(lambda b, r: RulesSource(b, r, params))
     else:
         labeller = recorded_labeller
     if args.suite:
