@@ -61,10 +61,11 @@ def selection_split(
     return split_participants(cached_trials(selection_spec(seed), cache, jobs=jobs))
 
 
-BUDGET_STRIDE = 10
-"""Windows every 20 ms for the candidates: a loaded 2-core machine trains them all in an hour."""
-BUDGET_EPOCHS = 40
-BUDGET_PATIENCE = 5
+BUDGET_STRIDE = 20
+"""Windows every 40 ms for the candidates (a 120 ms window: they overlap by two thirds): a
+shared, loaded 2-core machine trains each in minutes."""
+BUDGET_EPOCHS = 20
+BUDGET_PATIENCE = 3
 
 
 def _config(
@@ -85,12 +86,9 @@ def _config(
 CANDIDATES: dict[str, TrainConfig] = {
     # The paper's features, standardised (no transform, no augmentation) at the budget.
     "standard": _config("standard"),
-    # asinh: sub-newton forces (a resting hand, a light grip) stay visible beside a 40 N push.
-    "asinh": _config("asinh"),
-    # Driving backwards (a correction, pulling the robot back) is still Driving.
+    # asinh: sub-newton forces (a resting hand, a light grip) stay visible beside a 40 N
+    # push; flip: driving backwards (a correction, pulling the robot back) is still Driving.
     "asinh+flip": _config("asinh", flip=0.5),
-    # The sensors' bias: a tare residue (0.15 N sd) and its drift over a trial.
-    "asinh+flip+offset": _config("asinh", flip=0.5, f_offset_n=0.3),
     # The configuration shipped before this protocol (chosen on a testing-domain study).
     "asinh+vgain1-4+flip": _config("asinh", v_gain=(1.0, 4.0), flip=0.5),
 }

@@ -32,9 +32,9 @@ def test_the_split_holds_whole_participants_out() -> None:
 def test_candidates_are_scored_on_the_held_out_participants(tmp_path: Path) -> None:
     data = trials(8)
     fit, select = split_participants(data, n_fit=2)
-    quick = {name: replace(CANDIDATES[name], epochs=1) for name in ("standard", "asinh")}
+    quick = {name: replace(CANDIDATES[name], epochs=1) for name in ("standard", "asinh+flip")}
     scored = select_model(fit, select, quick, models_dir=tmp_path)
-    assert [s.name for s in scored] == ["standard", "asinh"]
+    assert [s.name for s in scored] == ["standard", "asinh+flip"]
     for s in scored:  # every selection trial, and only those, was scored
         assert {t.key for t in s.select.trials} == {t.key for t in select}
         assert s.path is not None and s.path.exists()
@@ -43,11 +43,11 @@ def test_candidates_are_scored_on_the_held_out_participants(tmp_path: Path) -> N
         s.select.processed["overall"].accuracy for s in scored
     )
     # a stored model is reused for its own configuration, refused for another
-    again, _ = fit_model("asinh", scored[1].config, fit, tmp_path)
+    again, _ = fit_model("asinh+flip", scored[1].config, fit, tmp_path)
     assert again.sha256 == scored[1].model.sha256
     other = TrainConfig(epochs=1, dataset=DatasetConfig(stride=7))
     with pytest.raises(InputError, match="another configuration"):
-        fit_model("asinh", other, fit, tmp_path)
+        fit_model("asinh+flip", other, fit, tmp_path)
 
 
 def test_a_rules_file_is_read_and_checked(
