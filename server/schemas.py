@@ -564,6 +564,9 @@ class ControllerPublic(BaseModel):
     recorder: dict[str, Any]
     prompt: dict[str, Any]
     """The prompt page's current screen, clients and measured latency."""
+    lsl: dict[str, Any] | None = None
+    """The Lab Streaming Layer outlets (docs/lsl.md): samples and markers pushed, whether an
+    inlet is connected, source ids; null when they are off."""
 
 
 class CommandResult(BaseModel):

@@ -45,6 +45,15 @@ class ServeInfo:
     controller: str
     station: str
     liveview_url: str | None = None
+    lsl: str | None = None
+    """The LSL streams, or why they are not running; None when not asked for."""
+
+
+def _lsl_line(station: Station) -> str:
+    if station.lsl is None:
+        return f"not running: {station.lsl_error or 'no controller'}"
+    data, events = station.lsl.stats()["source_ids"]
+    return f"phrilab, phrilab-events (source ids {data}, {events})"
 
 
 def port_free(host: str, port: int) -> bool:
@@ -110,6 +119,7 @@ def serve(
                 controller=what,
                 station=settings.station,
                 liveview_url=station.liveview.url if station.liveview is not None else None,
+                lsl=_lsl_line(station) if settings.lsl else None,
             )
         )
 

@@ -128,6 +128,10 @@ class Settings(BaseSettings):
     station: str = Field(default_factory=socket.gethostname)
     """This station's name (sessions record where they ran); the host name by default."""
 
+    lsl: bool = False
+    """Publish the controller's records and trial events as Lab Streaming Layer streams
+    (`phrilab`, `phrilab-events`; docs/lsl.md), for LabRecorder beside other devices."""
+
     # --- the controller (controller.config.ControllerConfig)
     robot: str = _CONTROLLER.robot
     """`sim` (in-process plant), `udp://HOST:PORT` (a UDP robot peer) or `franka://HOST`

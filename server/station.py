@@ -34,6 +34,7 @@ from server.controller_commands import ControllerCommands
 from server.db import make_engine, make_sessionmaker, record_software_version
 from server.listener import StationListener
 from server.liveview import LiveView
+from server.lsl import LslOutlet, TrialContexts
 from server.messages import (
     ControllerStarted,
     ControllerView,
@@ -159,6 +160,9 @@ class Station:
         self.started_at: datetime | None = None
         self.loop_priority = "normal"
         self.liveview: LiveView | None = None
+        self.lsl: LslOutlet | None = None
+        self.lsl_error = ""
+        """Why the LSL outlets asked for (settings.lsl) are not running, "" when they are."""
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -191,6 +195,8 @@ class Station:
             self.prompts.update(cause="controller", controller=ControllerState.UP)
         if self.options.liveview and self.options.controller:
             self._start_liveview()
+        if self.settings.lsl and self.options.controller:
+            self._start_lsl()
         for callback in self.on_started:
             callback(self)
 
@@ -202,6 +208,23 @@ class Station:
             log.warning("live view not started: %s", exc)
             return
         self.liveview = view
+
+    def _start_lsl(self) -> None:
+        s = self.settings
+        outlet = LslOutlet(
+            self.data_dir,
+            station=s.station,
+            rate_hz=s.rate_hz,
+            time_scale=s.time_scale,
+            contexts=TrialContexts(self.sessions),
+        )
+        try:
+            outlet.start()
+        except (ImportError, RuntimeError, OSError) as exc:  # the station runs on without it
+            self.lsl_error = str(exc) or repr(exc)
+            log.warning("LSL outlets not started: %s", self.lsl_error)
+            return
+        self.lsl = outlet
 
     def begin_shutdown(self) -> None:
         """Start stopping the controller now (a signal arrived), without waiting for it."""
@@ -227,6 +250,8 @@ class Station:
                 self.supervisor.stop()  # first: the robot to a safe stop, the trial finished
             if self.liveview is not None:
                 self.liveview.stop()
+            if self.lsl is not None:
+                self.lsl.stop()  # after the controller: its last markers go out
             self.recorder.stop()
             self.engine.dispose()
             self._stopped = True
@@ -246,6 +271,7 @@ class Station:
             "live": self.recorder.live(),
             "recorder": self.recorder.stats(),
             "prompt": {**self.prompts.stats(), "loop_priority": self.loop_priority},
+            "lsl": self.lsl.stats() if self.lsl is not None else None,
         }
 
     def snapshot(self) -> State:

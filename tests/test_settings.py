@@ -256,6 +256,7 @@ def test_the_docs_list_every_setting_with_its_variable_flag_and_default() -> Non
     rows = _docs_rows()
     flags = {flag.path: flag.flag for flag in serve_command.FLAGS}
     flags["realtime"] = "--no-realtime"
+    flags["lsl"] = "--lsl"
     missing = [p for p in setting_paths() if p not in rows]
     assert not missing, f"docs/server.md, Configuration: add rows for {missing}"
     assert set(rows) <= set(setting_paths()), set(rows) - set(setting_paths())

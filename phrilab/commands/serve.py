@@ -6,6 +6,7 @@ recorder and the HTTP/WebSocket server, until Ctrl-C (the controller stops safel
     phrilab serve --robot udp://192.168.0.10:30200 --rate 1000 --host 0.0.0.0 --v-max 0.2
     PHRILAB_OPERATOR_TOKEN=secret phrilab serve --database-url postgresql://lab@db/phrilab
     PHRILAB_SAFETY__F_MAX_N=100 PHRILAB_TRIAL__TIMEOUT_S=60 phrilab serve
+    phrilab serve --lsl --robot udp://192.168.0.10:30200 --rate 1000   # + LSL streams
 
 Settings come from flags, then PHRILAB_* variables, then a .env file (server.settings); every
 setting has a variable, the common ones a flag (docs/server.md, "Configuration").
@@ -53,7 +54,8 @@ FLAGS = (
     Flag("--x-min", "safety.x_min_m", float, "workspace along X, lower end, m"),
     Flag("--x-max", "safety.x_max_m", float, "workspace along X, upper end, m"),
 )
-"""Flag -> setting. `--no-realtime` sets `realtime` false; the others below are not settings."""
+"""Flag -> setting. `--no-realtime` sets `realtime` false, `--lsl` sets `lsl`; the others below
+are not settings."""
 
 
 def _dest(flag: Flag) -> str:
@@ -83,6 +85,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="the controller and the prompt path do not ask the OS for RT (PHRILAB_REALTIME)",
     )
     parser.add_argument(
+        "--lsl",
+        action="store_true",
+        help="publish Lab Streaming Layer streams phrilab and phrilab-events (PHRILAB_LSL)",
+    )
+    parser.add_argument(
         "--no-controller", action="store_true", help="do not start a controller (API only)"
     )
     parser.add_argument("--no-liveview", action="store_true", help="do not run the live view")
@@ -98,6 +105,8 @@ def overrides(args: argparse.Namespace) -> dict[str, Any]:
     }
     if args.no_realtime:
         given["realtime"] = False
+    if args.lsl:
+        given["lsl"] = True
     return nested(given)
 
 
@@ -126,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
             f"  prompt page       {info.prompt_url}\n"
             f"  live view         {info.liveview_url or 'not running'}\n"
             f"  controller        {info.controller}\n"
-            "Ctrl-C stops the controller safely, then the server.",
+            + (f"  LSL streams       {info.lsl}\n" if info.lsl is not None else "")
+            + "Ctrl-C stops the controller safely, then the server.",
             flush=True,
         )
 
