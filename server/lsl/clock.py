@@ -41,6 +41,4 @@ class LslClock:
 
     def seconds(self, t_s: np.ndarray) -> np.ndarray:
         """LSL times of controller times `t_s`, s (float64; call once `known`)."""
-        offset = self.map.offset_ns
-        assert offset is not None, "no record observed yet"
-        return (offset + np.asarray(t_s, dtype=np.float64) * 1e9 / self.map.time_scale) / 1e9
+        return self.map.mono_s(t_s)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 
 class ClockMap:
     """Controller clock -> CLOCK_MONOTONIC. The controller stamps `t_s = (now - t0) x scale`
@@ -29,3 +31,9 @@ class ClockMap:
         if self.offset_ns is None or not math.isfinite(t_s):
             return None
         return int(self.offset_ns + t_s * 1e9 / self.time_scale)
+
+    def mono_s(self, t_s: np.ndarray) -> np.ndarray:
+        """CLOCK_MONOTONIC of controller times `t_s` (s), s, float64 (call after a record)."""
+        offset = self.offset_ns
+        assert offset is not None, "no record observed yet"
+        return (offset + np.asarray(t_s, dtype=np.float64) * 1e9 / self.time_scale) / 1e9
