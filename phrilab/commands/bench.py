@@ -22,6 +22,7 @@ BENCHES: dict[str, str] = {
     "prompt": "prompt latency, controller phase event -> page update in a real browser",
     "export": "export time of a simulated 144-trial study",
     "liveview": "loop statistics with and without live-view clients",
+    "lsl": "loop statistics with and without the LSL outlets and their inlets",
 }
 
 
