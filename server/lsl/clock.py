@@ -8,8 +8,7 @@ tests/test_lsl.py checks that local_clock() lies between two time.monotonic() re
 
 The estimate: a record stamped t_s (the cycle's input) was written compute_us later and read
 later still, so every read gives an upper bound on the controller clock's zero; the smallest
-is kept (ClockMap). Its error is the shortest write-to-read delay seen, a few tens of us once
-a few hundred reads have been made (docs/lsl.md).
+is kept (ClockMap). Its error is the shortest write-to-read delay seen (docs/lsl.md).
 """
 
 from __future__ import annotations
