@@ -143,6 +143,9 @@ def test_serve_lsl_streams_a_session_to_real_inlets(
     extra = ["--sim-participant", "fast", "--time-scale", str(SCALE)]
     server = serve_process(extra=[*extra, "--lsl", "--station", station])
     client = server.client()
+    assert f"LSL streams       phrilab, phrilab-events (source ids phrilab/{station}/data" in (
+        server.output()
+    )
     found = {}
     for stream in ("data", "events"):
         infos = pylsl.resolve_byprop("source_id", f"phrilab/{station}/{stream}", timeout=10)

@@ -157,12 +157,13 @@ def test_nested_variables_dotenv_and_overrides_merge_field_by_field(
     monkeypatch.setenv("PHRILAB_TIME_SCALE", "4")
     monkeypatch.setenv("PHRILAB_REALTIME", "false")
     monkeypatch.setenv("PHRILAB_STATION", "bench-2")
+    monkeypatch.setenv("PHRILAB_LSL", "1")
     s = get_settings(safety={"v_max_mps": 0.2}, sim={"participant": "fast"})
     assert s.safety == SafetyLimits(v_max_mps=0.2, a_max_mps2=3.0, f_max_n=90.0, x_max_m=0.3)
     assert s.sim == SimSettings(participant="fast", seed=7)
     assert s.trial == TrialSettings(timeout_s=60.0, rest_s=1.0)
     assert s.loop == LoopSettings(force_deadband_n=0.5)
-    assert (s.time_scale, s.realtime, s.station) == (4.0, False, "bench-2")
+    assert (s.time_scale, s.realtime, s.station, s.lsl) == (4.0, False, "bench-2", True)
     cfg = controller_config(s)
     assert (cfg.limits, cfg.sim, cfg.trial, cfg.loop) == (s.safety, s.sim, s.trial, s.loop)
     assert (cfg.time_scale, cfg.realtime, cfg.rate_hz) == (4.0, False, 500.0)
@@ -210,14 +211,16 @@ def test_serve_flags_set_the_tree_over_the_environment(monkeypatch: pytest.Monke
     monkeypatch.setenv("PHRILAB_SAFETY__F_MAX_N", "100")
     monkeypatch.setenv("PHRILAB_SIM__PARTICIPANT", "fast")
     flags = "--rate 1000 --v-max 0.1 --x-max 0.3 --sim-seed 3 --time-scale 2 --no-realtime"
-    args = _serve_args(*flags.split(), "--station", "lab-a")
+    args = _serve_args(*flags.split(), "--station", "lab-a", "--lsl")
     s = get_settings(**serve_command.overrides(args))
+    assert s.lsl
     assert s.safety == SafetyLimits(v_max_mps=0.1, f_max_n=100.0, x_max_m=0.3)
     assert s.sim == SimSettings(participant="fast", seed=3)
     assert (s.rate_hz, s.time_scale, s.realtime, s.station) == (1000, 2.0, False, "lab-a")
     # No flag given: nothing overridden (the environment's and the defaults apply).
     assert serve_command.overrides(_serve_args()) == {}
     assert get_settings(**serve_command.overrides(_serve_args())).safety.v_max_mps == 0.25
+    assert not get_settings(**serve_command.overrides(_serve_args())).lsl
 
 
 def test_every_serve_flag_names_a_setting() -> None:
