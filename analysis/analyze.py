@@ -195,7 +195,7 @@ def _lacking(
     return out
 
 
-def _statistics(
+def study_statistics(
     rows: Sequence[dict[str, Any]],
     participants: Sequence[str],
     conditions: Sequence[str],
@@ -208,7 +208,10 @@ def _statistics(
     list[dict[str, Any]],
     list[str],
 ]:
-    """The --json document and the summary tables, for every metric key."""
+    """The --json document and the summary tables, for every metric key, from trial table rows
+    (analysis.trials; only valid rows count): (document, participant means, condition summary,
+    ANOVA rows, pairwise rows, the participants with every condition). `phrilab simulate`'s
+    summaries (analysis.study.summarize) use the same."""
     doc_conditions: dict[str, Any] = {}
     excluded_rows = excluded(rows)
     for c in conditions:
@@ -631,7 +634,7 @@ def analyze_source(
             [s["participant"] for s in context.sessions] + [r["participant"] for r in rows]
         )
     )
-    document, means, summary, anova_rows, pair_rows, complete = _statistics(
+    document, means, summary, anova_rows, pair_rows, complete = study_statistics(
         rows, participants, conditions, reference
     )
     lacking = _lacking(rows, participants, conditions)
@@ -828,5 +831,6 @@ __all__ = [
     "analyze_study",
     "dictionary_rows",
     "mean_ci_curve",
+    "study_statistics",
     "write_analysis",
 ]

@@ -266,7 +266,47 @@ def stability_figure(
     return fig
 
 
+def draw_effects_figure(
+    metrics: Sequence[tuple[str, str]],
+    per_draw: Mapping[str, Mapping[str, Sequence[float | None]]],
+    reference: str,
+) -> Any:
+    """The condition effects over independent study draws: per metric (a panel) and condition,
+    every draw's relative change of the population mean against the reference (dots), the
+    median (bar) and the 2.5-97.5 % interval over draws (line); the axis is linear within
+    +-100 % and logarithmic beyond.
+
+    per_draw: {metric: {condition: [change per draw, None where it has none]}}.
+    """
+    fig, axes = _figure(3.0 * len(metrics), 3.8, 1, len(metrics), sharey=True)
+    rng = np.random.default_rng(0)  # a fixed horizontal jitter: reruns give the same SVG
+    for ax, (key, title) in zip(axes[0], metrics, strict=True):
+        conds = [c for c in per_draw.get(key, {}) if c != reference]
+        for i, c in enumerate(conds):
+            v = np.array([x for x in per_draw[key][c] if x is not None], dtype=np.float64) * 100
+            if v.size == 0:
+                continue
+            jitter = rng.uniform(-0.12, 0.12, v.size)
+            ax.plot(i + jitter, v, "o", ms=3.5, color=colour(i), alpha=0.7)
+            lo, mid, hi = np.percentile(v, [2.5, 50.0, 97.5])
+            ax.plot([i - 0.25, i + 0.25], [mid, mid], color="k", lw=1.5)
+            ax.plot([i + 0.3, i + 0.3], [lo, hi], color="k", lw=1)
+        ax.axhline(0.0, color="0.6", lw=0.8, ls="--")
+        # Linear within +-100 %, compressed above: a control that rings x10 stays on the page.
+        ax.set_yscale("symlog", linthresh=100.0, linscale=2.0)
+        ticks = [-100, -50, -25, 0, 25, 50, 100, 300, 1000, 3000]
+        ax.set_yticks(ticks, [f"{t:+d}" if t else "0" for t in ticks])
+        ax.grid(axis="y", color="0.9", lw=0.6)
+        ax.set_xticks(np.arange(len(conds)), conds)
+        ax.set_xlim(-0.6, len(conds) - 0.4)
+        ax.set_title(title, fontsize=10)
+    axes[0, 0].set_ylabel(f"change against {reference} [%]")
+    fig.suptitle("Per draw (dots), median (bar) and 2.5-97.5 % over draws (line)", fontsize=10)
+    return fig
+
+
 __all__ = [
+    "draw_effects_figure",
     "metric_bars_figure",
     "passivity_figure",
     "render",

@@ -12,7 +12,9 @@ Over one trial with samples t (s), v (m/s), F_h (N), F_int (N) and subtask label
   piecewise-constant signals; so t_c - t_d is exactly the Driving duration).
 - A_f^max: the Contact velocity, linearly detrended, band-passed (Butterworth, zero phase), then
   Hann-windowed and zero-padded into a single-sided amplitude spectrum normalised so that a
-  steady sinusoid of amplitude A reads A; the peak within the band and its frequency.
+  steady sinusoid of amplitude A reads A; the peak within the band and its frequency. Beside
+  it the same peak with a plain FFT (boxcar), and over steady drilling (Contact without its
+  first 0.5 s, where touching the surface rings).
   See docs/metrics.md for every choice and the accuracy measured.
 
     from analysis.metrics import trial_metrics
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Final, Literal
 
@@ -51,6 +53,8 @@ class TrialMetrics:
     peak_osc_frequency_contact_hz: float  # frequency of that peak, Hz
     duration_driving_s: float  # t_c - t_d, s
     duration_contact_s: float  # length of the first Contact run, s
+    peak_osc_amplitude_contact_boxcar_mps: float  # A_f^max with a plain FFT (no window), m/s
+    peak_osc_amplitude_steady_mps: float  # A_f^max over Contact after its onset transient, m/s
 
     def to_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
@@ -66,6 +70,8 @@ METRIC_UNITS: Final = {
     "peak_osc_frequency_contact_hz": "Hz",
     "duration_driving_s": "s",
     "duration_contact_s": "s",
+    "peak_osc_amplitude_contact_boxcar_mps": "m/s",
+    "peak_osc_amplitude_steady_mps": "m/s",
 }
 
 METRIC_MEANINGS: Final = {
@@ -79,6 +85,13 @@ METRIC_MEANINGS: Final = {
     "peak_osc_frequency_contact_hz": "frequency of the oscillation peak",
     "duration_driving_s": "t_c - t_d: length of Driving",
     "duration_contact_s": "length of the first Contact run, up to the target depth",
+    "peak_osc_amplitude_contact_boxcar_mps": (
+        "A_f^max with a plain FFT (boxcar window, the paper's wording) over the whole Contact run"
+    ),
+    "peak_osc_amplitude_steady_mps": (
+        "A_f^max of steady drilling: the Contact run without its first 0.5 s (the onset "
+        "transient), the configured window"
+    ),
 }
 """One line per metric key for data dictionaries (docs/metrics.md has the full definitions)."""
 
@@ -97,6 +110,8 @@ class MetricsConfig:
     pad_factor: zero-pad the FFT to at least this many times the segment length.
     min_contact_s: shortest Contact run accepted, s (one period of the band's lower edge).
     min_driving_samples: fewest Driving samples accepted.
+    steady_skip_s: the onset transient the steady-drilling peak leaves out, s (at most half
+        the Contact run, and never below the spectrum's 16 samples).
     """
 
     band_hz: tuple[float, float] = (1.0, 20.0)
@@ -106,6 +121,7 @@ class MetricsConfig:
     pad_factor: int = 8
     min_contact_s: float = 1.0
     min_driving_samples: int = 2
+    steady_skip_s: float = 0.5
 
     def __post_init__(self) -> None:
         lo, hi = self.band_hz
@@ -121,6 +137,8 @@ class MetricsConfig:
             raise InputError(f"min_contact_s must be >= 0, got {self.min_contact_s}")
         if self.min_driving_samples < 1:
             raise InputError(f"min_driving_samples must be >= 1, got {self.min_driving_samples}")
+        if not self.steady_skip_s >= 0.0:
+            raise InputError(f"steady_skip_s must be >= 0, got {self.steady_skip_s}")
 
 
 PAPER: Final = MetricsConfig()
@@ -302,7 +320,13 @@ def trial_metrics(
             f"Contact segment too short: {duration_contact_s:.3g} s, {n_con} samples "
             f"(need at least {config.min_contact_s:g} s and {_MIN_CONTACT_SAMPLES} samples)"
         )
-    amp, f_pk = peak_oscillation(*uniform_contact(t, v, seg), config)
+    v_con, fs_hz = uniform_contact(t, v, seg)
+    amp, f_pk = peak_oscillation(v_con, fs_hz, config)
+    amp_boxcar, _ = peak_oscillation(v_con, fs_hz, replace(config, window="boxcar"))
+    skip = max(
+        0, min(round(config.steady_skip_s * fs_hz), n_con // 2, n_con - _MIN_CONTACT_SAMPLES)
+    )
+    amp_steady, _ = peak_oscillation(v_con[skip:], fs_hz, config)
 
     return TrialMetrics(
         mean_f_h_driving_n=float(np.dot(f_h[drv], w) / w.sum()),
@@ -312,6 +336,8 @@ def trial_metrics(
         peak_osc_frequency_contact_hz=float(f_pk),
         duration_driving_s=duration_driving_s,
         duration_contact_s=duration_contact_s,
+        peak_osc_amplitude_contact_boxcar_mps=float(amp_boxcar),
+        peak_osc_amplitude_steady_mps=float(amp_steady),
     )
 
 

@@ -7,7 +7,14 @@ A study is specified by a `StudySpec` (a preset with overrides). Every participa
 every condition `reps` times in one seeded order shared by all participants (as in the
 paper). All trials run at once through the controller's loop code (`runner.run_trials`),
 split over worker processes; each trial's randomness comes from its own seed, so the results
-are bit-for-bit those of running each trial alone.
+are bit-for-bit those of running each trial alone. A paired study (`paired`) keys that seed
+by participant and repetition instead of position, so every condition meets the same intents
+and noise (common random numbers); `simulate_draws` runs independent draws of a study and
+summarises its effects over them.
+
+Summaries are the paper's statistics (analysis.analyze.study_statistics on the trial table of
+analysis.trials): participant means per condition, then the population mean with its 95 % t
+interval; every excluded trial is listed with its reason.
 
 The output folder holds `study.json` (the manifest) and `trials/*.phtrial`; it is written to
 a temporary sibling folder and renamed into place at the end, so a failed run leaves nothing.
@@ -22,7 +29,7 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -150,6 +157,7 @@ class StudySpec:
     profile: str = "population"  # or "fast": every participant is the quick test profile
     expected_damping_nspm: tuple[float, float] = (120.0, 280.0)  # expected before trial 1
     world: WorldSpec = field(default_factory=WorldSpec)
+    paired: bool = False  # trial seeds by participant and repetition, the same in every condition
 
     def validate(self) -> None:
         if self.participants < 1:
@@ -269,11 +277,13 @@ def plan_study(spec: StudySpec, extra_conditions: dict[str, Condition] | None = 
         for slot, cond in enumerate(order, start=1):
             seen[cond] = seen.get(cond, 0) + 1
             tid += 1
-            seed = _seed("trial", spec.population, spec.seed, pi, slot)
+            # Paired: the same draws for rep r of every condition (common random numbers).
+            key = ("paired", seen[cond]) if spec.paired else (slot,)
+            seed = _seed("trial", spec.population, spec.seed, pi, *key)
             k_reg = float("nan")
             if world.register_stiffness:
                 reg = np.random.default_rng(
-                    _seed("registration", spec.population, spec.seed, pi, slot)
+                    _seed("registration", spec.population, spec.seed, pi, *key)
                 )
                 error = world.stiffness_registration_sd * reg.standard_normal()
                 k_reg = float(material.k_e_npm * np.exp(error))
@@ -377,6 +387,7 @@ class StudyResult:
     runs: list[TrialRun]
     wall_s: float
     metrics: list[dict[str, float | None] | None] = field(default_factory=list)
+    rows: list[dict[str, Any]] = field(default_factory=list)  # the trial table (analysis.trials)
 
     @property
     def simulated_s(self) -> float:
@@ -389,40 +400,68 @@ def simulate_study(
     progress: Callable[[int, int], None] | None = None,
 ) -> StudyResult:
     """Simulate the whole study; `jobs` worker processes (0 = one per CPU, 1 = in process)."""
-    plan = plan_study(spec)
-    check_labels(spec.labels, spec.rate_hz)
+    (result,) = simulate_studies([spec], jobs, progress)  # runs the generator to its end
+    return result
+
+
+def simulate_studies(
+    specs: Sequence[StudySpec],
+    jobs: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> Iterator[StudyResult]:
+    """Simulate several studies over one pool of `jobs` worker processes (0 = one per CPU,
+    1 = in process), yielding each StudyResult in order as soon as its trials are done (its
+    wall_s counts from the start); progress(done, total) over the trials of all of them."""
+    plans = [plan_study(spec) for spec in specs]
+    for spec in specs:
+        check_labels(spec.labels, spec.rate_hz)
     jobs = jobs or min(os.cpu_count() or 1, 4)
+    total = sum(len(p.trials) for p in plans)
     t0 = time.perf_counter()
-    n = len(plan.trials)
-    jobs = min(jobs, n)
-    if jobs <= 1:
+    if min(jobs, total) <= 1:
         done = [0]
 
         def tick(k: int) -> None:
             done[0] += k
             if progress:
-                progress(done[0], n)
+                progress(done[0], total)
 
-        runs = simulate_planned(plan, plan.trials, tick)
-    else:
-        # Interleave trials so every worker gets a similar mix of conditions.
-        parts = [[t.trial_id for t in plan.trials[i::jobs]] for i in range(jobs)]
-        ctx = multiprocessing.get_context("spawn")
-        counter = ctx.Value("q", 0)
-        by_id: dict[int, TrialRun] = {}
-        with ProcessPoolExecutor(jobs, ctx, initializer=_init_worker, initargs=(counter,)) as pool:
-            futures = [pool.submit(_worker, (spec, p)) for p in parts]
-            while not all(f.done() for f in futures):
-                wait(futures, timeout=0.25)
+        for plan in plans:
+            runs = simulate_planned(plan, plan.trials, tick)
+            yield _result(plan, runs, time.perf_counter() - t0)
+        return
+    # Interleave trials so every worker gets a similar mix of conditions; studies in order.
+    parts = [
+        [[t.trial_id for t in plan.trials[i::jobs]] for i in range(min(jobs, len(plan.trials)))]
+        for plan in plans
+    ]
+    ctx = multiprocessing.get_context("spawn")
+    counter = ctx.Value("q", 0)
+    with ProcessPoolExecutor(
+        min(jobs, total), ctx, initializer=_init_worker, initargs=(counter,)
+    ) as pool:
+        futures = [
+            [pool.submit(_worker, (plan.spec, p)) for p in study_parts]
+            for plan, study_parts in zip(plans, parts, strict=True)
+        ]
+        for k, plan in enumerate(plans):
+            mine = futures[k]
+            while not all(f.done() for f in mine):
+                wait(mine, timeout=0.25)
                 if progress:
-                    progress(int(counter.value), n)
-            for ids, fut in zip(parts, futures, strict=True):
+                    progress(int(counter.value), total)
+            by_id: dict[int, TrialRun] = {}
+            for ids, fut in zip(parts[k], mine, strict=True):
                 for tid, run in zip(ids, fut.result(), strict=True):
                     by_id[tid] = run
-        runs = [by_id[t.trial_id] for t in plan.trials]
-    wall = time.perf_counter() - t0
-    result = StudyResult(plan, runs, wall)
-    result.metrics = [analysis_metrics(r.records, spec.rate_hz) for r in runs]
+            futures[k] = []  # the caller may drop this study's records once it has them
+            yield _result(plan, [by_id[t.trial_id] for t in plan.trials], time.perf_counter() - t0)
+
+
+def _result(plan: StudyPlan, runs: list[TrialRun], wall_s: float) -> StudyResult:
+    result = StudyResult(plan, runs, wall_s)
+    result.metrics = [analysis_metrics(r.records, plan.spec.rate_hz) for r in runs]
+    result.rows = trial_rows(plan, runs)
     return result
 
 
@@ -437,43 +476,246 @@ def analysis_metrics(records: np.ndarray, rate_hz: float) -> dict[str, float | N
     return {k: (float(v) if np.isfinite(v) else None) for k, v in m.to_dict().items()}
 
 
+def trial_rows(plan: StudyPlan, runs: Sequence[TrialRun]) -> list[dict[str, Any]]:
+    """The trial table of a simulated study (analysis.trials.evaluate_trial, one attempt per
+    slot), exactly the rows `phrilab analyze` gives for its folder."""
+    from analysis.studysource import SIM_STATUS, model_sha256, subtask_source_name
+    from analysis.trials import TrialMeta, evaluate_trial
+
+    labels = plan.spec.labels
+    source, sha = subtask_source_name(labels), model_sha256(labels)
+    rows = []
+    for t, run in zip(plan.trials, runs, strict=True):
+        meta = TrialMeta(
+            participant=t.participant,
+            session=t.participant_index + 1,
+            condition=t.condition,
+            slot=t.slot,
+            attempt=1,
+            status=SIM_STATUS.get(run.outcome, run.outcome),
+            trial_id=t.trial_id,
+            rep=t.rep,
+            status_reason=run.reason if run.outcome != "done" else None,
+            subtask_source=source,
+            model_sha256=sha,
+            simulated=True,
+        )
+        rows.append(evaluate_trial(meta, run.records).row)
+    return rows
+
+
 SUMMARY_KEYS = (
     "effort_driving_j",
     "mean_f_h_driving_n",
     "mean_v_driving_mps",
     "peak_osc_amplitude_contact_mps",
+    "peak_osc_amplitude_contact_boxcar_mps",
+    "peak_osc_amplitude_steady_mps",
 )
+"""The metrics a study summary and its effects report (analysis.metrics keys)."""
+
+REFERENCE = "C1"
+"""The condition effects are relative to (else a study's first condition)."""
 
 
-def _mean(values: Sequence[float | None]) -> float | None:
-    vals = [v for v in values if v is not None]
-    return float(np.mean(vals)) if vals else None
+def reference_condition(conditions: Sequence[str]) -> str:
+    return REFERENCE if REFERENCE in conditions else conditions[0]
 
 
 def summarize(result: StudyResult) -> dict[str, Any]:
-    """{"trials": N, "conditions": {name: {metric: mean over trials}}} (+ counts)."""
-    by_cond: dict[str, list[dict[str, float | None]]] = {c: [] for c in result.plan.spec.conditions}
-    skipped = 0
-    for t, m in zip(result.plan.trials, result.metrics, strict=True):
-        if m is None:
-            skipped += 1
-        else:
-            by_cond[t.condition].append(m)
-    deepest: dict[str, float] = {c: 0.0 for c in by_cond}
-    for t, run in zip(result.plan.trials, result.runs, strict=True):
+    """The study's summary, the paper's statistics (analysis.analyze.study_statistics):
+
+    {"trials": N, "completed": N, "without_metrics": N, "reference": "C1",
+     "conditions": {name: {metric: population mean of the participant means (None if no
+        participant has a valid trial), "ci": {metric: {"low", "high"}} (95 % t interval over
+        participants; None with fewer than 2), "n": valid trials, "n_participants": N,
+        "excluded": [{"trial", "participant", "slot", "reason"}], "max_depth_mm": deepest hole
+        of all its trials}},
+     "effects": {metric: {name: relative change of the population mean against the reference}}}
+
+    A trial counts when analysis.trials says it is valid (completed, reached the target, its
+    metrics computed); every other trial is in "excluded" with its reason.
+    """
+    from analysis.analyze import study_statistics
+    from analysis.trials import excluded
+
+    plan = result.plan
+    rows = result.rows or trial_rows(plan, result.runs)
+    conditions = list(plan.spec.conditions)
+    participants = [p.code for p in plan.participants]
+    reference = reference_condition(conditions)
+    document = study_statistics(rows, participants, conditions, reference)[0]
+    deepest: dict[str, float] = {c: 0.0 for c in conditions}
+    for t, run in zip(plan.trials, result.runs, strict=True):
         deepest[t.condition] = max(deepest[t.condition], run.hole_depth_m)
-    conditions: dict[str, Any] = {}
-    for name, rows in by_cond.items():
-        conditions[name] = {k: _mean([r[k] for r in rows]) for k in SUMMARY_KEYS}
-        conditions[name]["n"] = len(rows)
+    dropped = excluded(rows)
+    out: dict[str, Any] = {}
+    for name in conditions:
+        cell = document["conditions"][name]
+        summary: dict[str, Any] = {k: cell[k]["mean"] for k in SUMMARY_KEYS}
+        summary["n"] = cell["n_trials"]
+        summary["n_participants"] = cell["n_participants"]
+        summary["ci"] = {
+            k: None
+            if cell[k]["ci_low"] is None
+            else {"low": cell[k]["ci_low"], "high": cell[k]["ci_high"]}
+            for k in SUMMARY_KEYS
+        }
+        summary["excluded"] = [
+            {
+                "trial": e["trial_id"],
+                "participant": e["participant"],
+                "slot": e["slot"],
+                "reason": e["reason"],
+            }
+            for e in dropped
+            if e["condition"] == name
+        ]
         # The deepest hole of the condition's trials, every trial counted (mm).
-        conditions[name]["max_depth_mm"] = round(deepest[name] * 1e3, 4)
+        summary["max_depth_mm"] = round(deepest[name] * 1e3, 4)
+        out[name] = summary
     return {
         "trials": len(result.runs),
-        "conditions": conditions,
+        "conditions": out,
         "completed": sum(r.outcome == "done" for r in result.runs),
-        "without_metrics": skipped,
+        "without_metrics": sum(m is None for m in result.metrics),
+        "reference": reference,
+        "effects": {k: document["effects"][k] for k in SUMMARY_KEYS},
     }
+
+
+# ---------------------------------------------------------------------------- draws
+
+
+def draw_specs(spec: StudySpec, draws: int) -> list[StudySpec]:
+    """`draws` independent studies of `spec`: draw d (0-based) has seed spec.seed + d, so new
+    participants, order, intents and noise; draw 0 is `spec` itself."""
+    if draws < 1:
+        raise InputError(f"draws must be >= 1, got {draws}")
+    return [replace(spec, seed=spec.seed + d) for d in range(draws)]
+
+
+def over_draws(values: Sequence[float | None]) -> dict[str, Any]:
+    """{"median", "low", "high", "n"}: the median and the 2.5 and 97.5 % percentiles (numpy's
+    linear interpolation) of the draws that have a value, and how many do (None if none)."""
+    have = np.array([v for v in values if v is not None], dtype=np.float64)
+    if have.size == 0:
+        return {"median": None, "low": None, "high": None, "n": 0}
+    low, mid, high = np.percentile(have, [2.5, 50.0, 97.5])
+    return {"median": float(mid), "low": float(low), "high": float(high), "n": int(have.size)}
+
+
+def draws_document(
+    specs: Sequence[StudySpec], summaries: Sequence[dict[str, Any]]
+) -> dict[str, Any]:
+    """What `phrilab simulate --draws N --json` prints, from every draw's summary:
+
+    {"trials": N over all draws, "reference": "C1",
+     "conditions": {name: {metric: median over draws of the population mean, "n": valid
+        trials of all draws, "excluded": [{"draw", "trial", "participant", "slot", "reason"}],
+        "max_depth_mm": deepest hole of all draws}},
+     "effects": {metric: {name: {"median", "low", "high", "n"}}} (the relative change against
+        the reference, per draw, over draws; see over_draws),
+     "draws": [{"draw": 1-based, "seed", "effects": that draw's summary effects}]}
+    """
+    conditions = list(specs[0].conditions)
+    reference = summaries[0]["reference"]
+    pooled: dict[str, Any] = {}
+    for name in conditions:
+        cells = [s["conditions"][name] for s in summaries]
+        row: dict[str, Any] = {k: over_draws([c[k] for c in cells])["median"] for k in SUMMARY_KEYS}
+        row["n"] = sum(c["n"] for c in cells)
+        row["excluded"] = [{"draw": d + 1, **e} for d, c in enumerate(cells) for e in c["excluded"]]
+        row["max_depth_mm"] = max(c["max_depth_mm"] for c in cells)
+        pooled[name] = row
+    effects = {
+        k: {c: over_draws([s["effects"][k][c] for s in summaries]) for c in conditions}
+        for k in SUMMARY_KEYS
+    }
+    return {
+        "trials": sum(s["trials"] for s in summaries),
+        "reference": reference,
+        "conditions": pooled,
+        "effects": effects,
+        "draws": [
+            {"draw": d + 1, "seed": spec.seed, "effects": s["effects"]}
+            for d, (spec, s) in enumerate(zip(specs, summaries, strict=True))
+        ],
+    }
+
+
+EFFECT_FIGURE_METRICS = (
+    ("effort_driving_j", "E_h^tot, Driving"),
+    ("peak_osc_amplitude_contact_mps", "A_f^max, Contact (Hann)"),
+    ("peak_osc_amplitude_contact_boxcar_mps", "A_f^max, Contact (plain FFT)"),
+    ("peak_osc_amplitude_steady_mps", "A_f^max, steady drilling (Hann)"),
+)
+"""The panels of the draws' effects figure (metric key, title)."""
+
+
+def draws_figure(document: dict[str, Any]) -> Any:
+    """The effects of a draws document as a figure (analysis.figures.draw_effects_figure)."""
+    from analysis.figures import draw_effects_figure
+
+    per_draw = {
+        k: {c: [d["effects"][k][c] for d in document["draws"]] for c in document["conditions"]}
+        for k, _ in EFFECT_FIGURE_METRICS
+    }
+    return draw_effects_figure(EFFECT_FIGURE_METRICS, per_draw, document["reference"])
+
+
+def simulate_draws(
+    spec: StudySpec,
+    draws: int,
+    out: str | Path,
+    jobs: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Simulate `draws` independent studies of `spec` (draw_specs) over one worker pool and
+    write them into the new folder `out`: draw-01/, draw-02/, ... (each a study folder, as
+    write_study), draws.json (the spec, every draw's seed, folder and summary, and
+    draws_document) and effects.png / effects.svg (draws_figure). Returns draws_document.
+    Built in a hidden sibling folder and renamed into place: a failure leaves nothing."""
+    from analysis.figures import render
+
+    specs = draw_specs(spec, draws)
+    dest = Path(out)
+    if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
+        raise InputError(f"output folder {dest} exists and is not empty (never overwritten)")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+    try:
+        summaries, entries = [], []
+        t0 = time.perf_counter()
+        for d, result in enumerate(simulate_studies(specs, jobs, progress)):
+            folder = f"draw-{d + 1:02d}"
+            write_study(result, tmp / folder)
+            summary = summarize(result)
+            summaries.append(summary)
+            entries.append(
+                {"draw": d + 1, "seed": result.plan.spec.seed, "folder": folder, "summary": summary}
+            )
+            del result  # its records are on disk now
+        document = draws_document(specs, summaries)
+        manifest = {
+            "format": "phrilab-draws",
+            "software_version": __version__,
+            "spec": asdict(spec),
+            "wall_s": time.perf_counter() - t0,
+            "draws": entries,
+            "document": document,
+        }
+        (tmp / "draws.json").write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
+        png, svg = render(draws_figure(document))
+        (tmp / "effects.png").write_bytes(png)
+        (tmp / "effects.svg").write_bytes(svg)
+        if dest.exists():
+            dest.rmdir()
+        tmp.rename(dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return document
 
 
 def _finite_or_none(value: float) -> float | None:

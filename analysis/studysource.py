@@ -119,14 +119,16 @@ class StudySource(ABC):
 # ---------------------------------------------------------------------------- simulation
 
 
-def _model_sha256(labels: str | None) -> str | None:
+def model_sha256(labels: str | None) -> str | None:
+    """SHA-256 of the model file a study's `labels` names (None for oracle, rules, no file)."""
     if not labels or labels in ("oracle", "rules"):
         return None
     path = Path(labels)
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
-def _subtask_source(labels: str | None) -> str | None:
+def subtask_source_name(labels: str | None) -> str | None:
+    """The trial table's subtask_source for a study's `labels`: oracle, rules, model FILE."""
     if not labels or labels in ("oracle", "rules"):
         return labels
     return f"model {Path(labels).name}"
@@ -146,8 +148,8 @@ class SimulatedStudySource(StudySource):
         self._session = {code: i + 1 for i, code in enumerate(codes)}
         self._trial_ids = [int(e.get("trial_id", i + 1)) for i, e in enumerate(manifest["trials"])]
         labels = spec.get("labels")
-        self._source = _subtask_source(labels)
-        self._sha = _model_sha256(labels)
+        self._source = subtask_source_name(labels)
+        self._sha = model_sha256(labels)
         self.context = StudyContext(
             kind="simulated study",
             source=str(self.study.folder),
@@ -242,7 +244,7 @@ def _arm_sources(events: list[dict[str, Any]]) -> dict[int, str]:
 def _simulated_labels(notes: Any) -> str | None:
     data = _json(notes)
     if isinstance(data, dict) and isinstance(data.get("simulated"), dict):
-        return _subtask_source(data["simulated"].get("labels"))
+        return subtask_source_name(data["simulated"].get("labels"))
     return None
 
 
@@ -740,12 +742,15 @@ __all__ = [
     "StudyContext",
     "StudySource",
     "TableStudySource",
+    "SIM_STATUS",
     "best_onsets",
     "database_tables",
     "exported_trial",
+    "model_sha256",
     "open_source",
     "read_export_table",
     "records_from_columns",
+    "subtask_source_name",
     "trial_meta",
     "trial_metas",
 ]

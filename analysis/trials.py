@@ -319,8 +319,8 @@ def mark_superseded(results: Sequence[TrialResult]) -> list[TrialResult]:
 
 
 def excluded(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The excluded attempts as {participant, session, condition, slot, attempt, reason};
-    attempts still pending (not run yet) are not excluded, only not there yet."""
+    """The excluded attempts as {participant, session, condition, slot, attempt, reason,
+    trial_id}; attempts still pending (not run yet) are not excluded, only not there yet."""
     return [
         {
             "participant": r["participant"],
@@ -329,6 +329,7 @@ def excluded(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             "slot": r["slot"],
             "attempt": r["attempt"],
             "reason": r["exclusion_reason"],
+            "trial_id": r["trial_id"],
         }
         for r in rows
         if not r["valid"] and r["status"] != PENDING

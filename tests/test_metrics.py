@@ -36,6 +36,8 @@ KEYS = (
     "peak_osc_frequency_contact_hz",
     "duration_driving_s",
     "duration_contact_s",
+    "peak_osc_amplitude_contact_boxcar_mps",
+    "peak_osc_amplitude_steady_mps",
 )
 
 
@@ -82,7 +84,7 @@ def butterworth_gain_sq(f_hz: float, fs_hz: float, band=(1.0, 20.0), order: int 
 
 
 def test_to_dict_has_exactly_the_paper_keys() -> None:
-    m = TrialMetrics(*range(7))
+    m = TrialMetrics(*range(len(KEYS)))
     assert tuple(m.to_dict()) == KEYS == METRIC_KEYS
     assert all(isinstance(v, float) for v in m.to_dict().values())
 
@@ -188,6 +190,62 @@ def test_boxcar_window_is_the_plain_fft_within_a_few_percent_on_long_segments() 
     m = trial_metrics(tr.t, v, np.ones_like(v), np.ones_like(v), tr.label, cfg)
     assert m.peak_osc_amplitude_contact_mps == pytest.approx(0.0015, rel=0.04)
     assert m.peak_osc_frequency_contact_hz == pytest.approx(7.3, abs=0.05)
+
+
+def test_the_boxcar_key_is_the_plain_fft_whatever_the_window() -> None:
+    tr = Trial(fs_hz=1000.0, contact_s=2.5)
+    v = contact_velocity(tr, 0.0015, 3.1, 0.4, noise_mps=0.0002)
+    ones = np.ones_like(v)
+    hann = trial_metrics(tr.t, v, ones, ones, tr.label)
+    boxcar = trial_metrics(tr.t, v, ones, ones, tr.label, MetricsConfig(window="boxcar"))
+    assert hann.peak_osc_amplitude_contact_boxcar_mps == boxcar.peak_osc_amplitude_contact_mps
+    assert boxcar.peak_osc_amplitude_contact_boxcar_mps == boxcar.peak_osc_amplitude_contact_mps
+    # Oracle: numpy's rfft of the band-passed segment, normalised by hand (no window).
+    from scipy import signal as sps
+
+    seg = v[tr.mask(subtask.CONTACT)]
+    sos = sps.butter(4, [1.0, 20.0], btype="bandpass", fs=1000.0, output="sos")
+    y = sps.sosfiltfilt(sos, sps.detrend(seg), padtype="even", padlen=1000)
+    n_fft = 8 * seg.size  # 20000, a fast length already: the grid the metric uses
+    amp = 2 * np.abs(np.fft.rfft(y, n_fft)) / seg.size
+    f = np.fft.rfftfreq(n_fft, 1e-3)
+    band = (f >= 1.0) & (f <= 20.0)
+    assert boxcar.peak_osc_amplitude_contact_mps == pytest.approx(amp[band].max(), rel=1e-9)
+
+
+def test_the_steady_peak_leaves_out_the_onset_transient() -> None:
+    """A ring of 20 mm/s at 2.4 Hz dying out over the first 0.5 s of Contact, over a steady
+    1 mm/s at 5 Hz: the steady peak reads the 5 Hz, the plain FFT of the whole run the ring."""
+    fs = 1000.0
+    tr = Trial(fs_hz=fs, contact_s=3.0)
+    tc = tr.contact_time()
+    ring = 0.02 * np.exp(-tc / 0.3) * np.sin(2 * np.pi * 2.4 * tc) * (tc < 0.5)
+    steady = 0.001 * np.sin(2 * np.pi * 5.0 * tc + 0.7)
+    v = np.where(tr.mask(subtask.CONTACT), ring + steady, 0.05)
+    ones = np.ones_like(v)
+    m = trial_metrics(tr.t, v, ones, ones, tr.label)
+    assert m.peak_osc_amplitude_steady_mps == pytest.approx(0.001, rel=0.03)
+    later = trial_metrics(  # oracle: the same trial with its first 0.5 s of Contact relabelled
+        tr.t,
+        v,
+        ones,
+        ones,
+        np.where(tr.mask(subtask.CONTACT) & (tc < 0.5), subtask.DRIVING, tr.label),
+    )
+    assert m.peak_osc_amplitude_steady_mps == pytest.approx(
+        later.peak_osc_amplitude_contact_mps, rel=1e-9
+    )
+    assert m.peak_osc_amplitude_contact_boxcar_mps > 1.2 * m.peak_osc_amplitude_steady_mps
+
+
+def test_the_steady_peak_skips_at_most_half_a_short_contact() -> None:
+    tr = Trial(fs_hz=500.0, contact_s=0.6)
+    v = contact_velocity(tr, 0.001, 6.0)
+    ones = np.ones_like(v)
+    m = trial_metrics(tr.t, v, ones, ones, tr.label, MetricsConfig(min_contact_s=0.5))
+    assert np.isfinite(m.peak_osc_amplitude_steady_mps) and m.peak_osc_amplitude_steady_mps > 0
+    with pytest.raises(InputError, match="steady_skip_s"):
+        MetricsConfig(steady_skip_s=-1.0)
 
 
 def test_drill_component_and_drift_are_rejected() -> None:
