@@ -33,7 +33,7 @@ WINDOWS = {
 def trial_means(result: Any) -> dict[str, dict[str, Any]]:
     """Per condition: the mean over trials with metrics of the effort and both oscillation
     peaks, and how many trials had none."""
-    configs = {w: MetricsConfig(window=w) for w in ("hann", "boxcar")}  # type: ignore[arg-type]
+    configs = {"hann": MetricsConfig(window="hann"), "boxcar": MetricsConfig(window="boxcar")}
     rows: dict[str, dict[str, list[float]]] = {}
     dropped: dict[str, int] = {}
     for trial, run in zip(result.plan.trials, result.runs, strict=True):
@@ -55,7 +55,7 @@ def trial_means(result: Any) -> dict[str, dict[str, Any]]:
 
 
 def measure(name: str, seed: int, draws: int, conditions: tuple[str, ...], jobs: int) -> Any:
-    per_draw = []
+    per_draw: list[dict[str, Any]] = []
     for d in range(draws):
         spec = preset(name, seed=seed + d, conditions=conditions)
         means = trial_means(simulate_study(spec, jobs=jobs))
