@@ -171,6 +171,9 @@ def test_oscillation_peak_recovers_amplitude_and_frequency(
     expected = 0.0015 * butterworth_gain_sq(f_hz, fs_hz)
     assert m.peak_osc_amplitude_contact_mps == pytest.approx(expected, rel=0.02)
     assert m.peak_osc_frequency_contact_hz == pytest.approx(f_hz, abs=0.05)
+    # The plain FFT (the paper's wording) against the same analytic sinusoid: its leakage and
+    # scalloping are larger than Hann's, hence the wider tolerance.
+    assert m.peak_osc_amplitude_contact_boxcar_mps == pytest.approx(expected, rel=0.04)
 
 
 def test_oscillation_near_the_band_edge_reads_the_filter_gain() -> None:
@@ -409,6 +412,7 @@ def test_cli_prints_the_metrics_as_json(tmp_path: Path, capsys: pytest.CaptureFi
     assert out["duration_contact_s"] == pytest.approx(3.0, rel=1e-12)
     assert out["peak_osc_amplitude_contact_mps"] == pytest.approx(0.001, rel=0.02)
     assert out["peak_osc_frequency_contact_hz"] == pytest.approx(6.0, abs=0.05)
+    assert out["peak_osc_amplitude_contact_boxcar_mps"] == pytest.approx(0.001, rel=0.04)
 
 
 def test_cli_table_names_every_metric(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
