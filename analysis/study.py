@@ -40,6 +40,7 @@ import numpy as np
 from controller import __version__
 from controller.admittance import check_rate
 from controller.conditions import Condition, resolve
+from controller.drivers.sim import FAST_PARTICIPANT, PARTICIPANTS, POPULATION
 from controller.errors import InputError
 from controller.loop import LoopConfig
 from controller.sim.material import Material, load_material
@@ -154,7 +155,7 @@ class StudySpec:
     seed: int = 1
     labels: str = "oracle"  # oracle, rules, or a model file
     rate_hz: float = 500.0
-    profile: str = "population"  # or "fast": every participant is the quick test profile
+    profile: str = POPULATION  # or FAST_PARTICIPANT: everyone is the quick test profile
     expected_damping_nspm: tuple[float, float] = (120.0, 280.0)  # expected before trial 1
     world: WorldSpec = field(default_factory=WorldSpec)
     paired: bool = False  # trial seeds by participant and repetition, the same in every condition
@@ -170,8 +171,10 @@ class StudySpec:
             raise InputError(f"rpm must be between 100 and 30000, got {self.rpm}")
         if not (np.isfinite(self.surface_m) and 0.05 <= self.surface_m <= 0.4):
             raise InputError(f"surface distance must be 0.05-0.4 m, got {self.surface_m}")
-        if self.profile not in ("population", "fast"):
-            raise InputError(f"unknown participant profile {self.profile!r} (population, fast)")
+        if self.profile not in PARTICIPANTS:
+            raise InputError(
+                f"unknown participant profile {self.profile!r} ({', '.join(PARTICIPANTS)})"
+            )
         check_population(self.population)
         check_rate(self.rate_hz)
         self.world.validate()
@@ -257,7 +260,7 @@ def plan_study(spec: StudySpec, extra_conditions: dict[str, Condition] | None = 
     people = []
     for i in range(spec.participants):
         code = f"P{i + 1:02d}"
-        if spec.profile == "fast":
+        if spec.profile == FAST_PARTICIPANT:
             people.append(replace(FAST, code=code))
         else:
             rng = np.random.default_rng(_seed("participant", spec.population, spec.seed, i))

@@ -20,6 +20,8 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -51,16 +53,77 @@ def trial_means(result: StudyResult) -> dict[str, dict[str, float | None]]:
             for t, m in zip(result.plan.trials, result.metrics, strict=True)
             if t.condition == c and m is not None
         ]
-        out[c] = {
-            k: float(np.mean(vals)) if (vals := [m[k] for m in ms if m[k] is not None]) else None
-            for k in METRICS
-        }
+        out[c] = {}
+        for k in METRICS:
+            vals = [float(v) for m in ms if (v := m[k]) is not None]
+            out[c][k] = float(np.mean(vals)) if vals else None
     return out
 
 
 def _change(means: dict[str, dict[str, float | None]], key: str, c: str, ref: str) -> float | None:
     a, b = means[c][key], means[ref][key]
     return None if a is None or b is None or b == 0 else a / b - 1.0
+
+
+def draw_record(result: StudyResult) -> dict[str, Any]:
+    """One draw's figures: its design, seed, old and study means, and exclusions per condition."""
+    summary = summarize(result)
+    conditions = result.plan.spec.conditions
+    return {
+        "design": "paired" if result.plan.spec.paired else "unpaired",
+        "seed": result.plan.spec.seed,
+        "participants": result.plan.spec.participants,
+        "reps": result.plan.spec.reps,
+        "trial_means": trial_means(result),
+        "participant_means": {
+            c: {k: summary["conditions"][c][k] for k in METRICS} for c in conditions
+        },
+        "excluded": {c: len(summary["conditions"][c]["excluded"]) for c in conditions},
+    }
+
+
+def effects_over_draws(records: list[dict[str, Any]], reference: str) -> dict[str, Any]:
+    """Per design: the effects over its draws (old and study summary) and the spread (sd over
+    draws) of the differences of the population means against the reference."""
+    out: dict[str, Any] = {}
+    for design in ("unpaired", "paired"):
+        per_draw = [r for r in records if r["design"] == design]
+        if not per_draw:
+            continue
+        conditions = [c for c in per_draw[0]["participant_means"] if c != reference]
+        out[design] = {
+            "draws": len(per_draw),
+            "seeds": [r["seed"] for r in per_draw],
+            "excluded": sum(sum(r["excluded"].values()) for r in per_draw),
+            "effects": {
+                kind: {
+                    k: {
+                        c: over_draws([_change(d[kind], k, c, reference) for d in per_draw])
+                        for c in conditions
+                    }
+                    for k in METRICS
+                }
+                for kind in ("trial_means", "participant_means")
+            },
+            "sd_of_difference": {
+                k: {
+                    c: float(
+                        np.std(
+                            [
+                                d["participant_means"][c][k] - d["participant_means"][reference][k]
+                                for d in per_draw
+                            ],
+                            ddof=1,
+                        )
+                    )
+                    if len(per_draw) > 1
+                    else None
+                    for c in conditions
+                }
+                for k in METRICS
+            },
+        }
+    return out
 
 
 def measure(
@@ -71,69 +134,35 @@ def measure(
     participants: int | None,
     reps: int | None,
     jobs: int,
-    designs: tuple[str, ...] = ("unpaired", "paired"),
-) -> dict[str, Any]:
-    """Per design: every draw's means (old and study summary) and the effects over draws."""
-    ref = reference_condition(conditions)
-    out: dict[str, Any] = {"preset": name, "seed": seed, "draws": draws, "reference": ref}
-    for design in designs:
-        spec = preset(
-            name,
-            seed=seed,
-            conditions=conditions,
-            participants=participants,
-            reps=reps,
-            paired=design == "paired",
+    log: Path | None = None,
+) -> list[dict[str, Any]]:
+    """Every draw of both designs over one worker pool, interleaved (unpaired d, paired d, ...)
+    so a run cut short has as many of each; each record appended to `log` (JSON lines) when
+    its draw is done."""
+    base = preset(name, seed=seed, conditions=conditions, participants=participants, reps=reps)
+    specs = [
+        s
+        for pair in zip(
+            draw_specs(replace(base, paired=False), draws),
+            draw_specs(replace(base, paired=True), draws),
+            strict=True,
         )
-        t0 = time.perf_counter()
-        per_draw: list[dict[str, Any]] = []
-        for result in simulate_studies(draw_specs(spec, draws), jobs):
-            summary = summarize(result)
-            study = {c: {k: summary["conditions"][c][k] for k in METRICS} for c in conditions}
-            per_draw.append(
-                {
-                    "seed": result.plan.spec.seed,
-                    "trial_means": trial_means(result),
-                    "participant_means": study,
-                    "excluded": {c: len(summary["conditions"][c]["excluded"]) for c in conditions},
-                }
-            )
-            print(f"{design}: draw {len(per_draw)}/{draws}", file=sys.stderr)
-        effects: dict[str, Any] = {}
-        for summary_kind in ("trial_means", "participant_means"):
-            effects[summary_kind] = {
-                k: {
-                    c: over_draws([_change(d[summary_kind], k, c, ref) for d in per_draw])
-                    for c in conditions
-                    if c != ref
-                }
-                for k in METRICS
-            }
-        spread = {
-            k: {
-                c: float(
-                    np.std(
-                        [
-                            d["participant_means"][c][k] - d["participant_means"][ref][k]
-                            for d in per_draw
-                        ],
-                        ddof=1,
-                    )
-                )
-                for c in conditions
-                if c != ref
-            }
-            for k in METRICS
-        }
-        out[design] = {
-            "wall_s": time.perf_counter() - t0,
-            "participants": spec.participants,
-            "reps": spec.reps,
-            "per_draw": per_draw,
-            "effects": effects,
-            "sd_of_difference": spread,
-        }
-    return out
+        for s in pair
+    ]
+    records = []
+    t0 = time.perf_counter()
+    for result in simulate_studies(specs, jobs):
+        record = draw_record(result)
+        records.append(record)
+        if log is not None:
+            with log.open("a", encoding="utf-8") as f:
+                f.write(json.dumps(record) + "\n")
+        print(
+            f"{record['design']} seed {record['seed']}: {len(records)}/{len(specs)} studies, "
+            f"{time.perf_counter() - t0:.0f} s",
+            file=sys.stderr,
+        )
+    return records
 
 
 def main() -> None:
@@ -145,20 +174,27 @@ def main() -> None:
     p.add_argument("--reps", type=int, default=None)
     p.add_argument("--conditions", default="C1,C2,C3")
     p.add_argument("--jobs", type=int, default=0)
-    p.add_argument("--designs", default="unpaired,paired", help="unpaired, paired or both")
+    p.add_argument("--log", type=Path, help="append each draw's figures here (JSON lines)")
+    p.add_argument("--from-log", type=Path, help="summarise this log instead of simulating")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     conditions = tuple(c.strip() for c in args.conditions.split(","))
-    figures = measure(
-        args.preset,
-        args.seed,
-        args.draws,
-        conditions,
-        args.participants,
-        args.reps,
-        args.jobs,
-        tuple(d.strip() for d in args.designs.split(",")),
-    )
+    if args.from_log is not None:
+        lines = args.from_log.read_text(encoding="utf-8").splitlines()
+        records = [json.loads(line) for line in lines if line.strip()]
+    else:
+        records = measure(
+            args.preset,
+            args.seed,
+            args.draws,
+            conditions,
+            args.participants,
+            args.reps,
+            args.jobs,
+            args.log,
+        )
+    reference = reference_condition(list(records[0]["participant_means"]))
+    figures = {"reference": reference, **effects_over_draws(records, reference)}
     if args.json:
         print(json.dumps(figures, indent=1))
         return
@@ -167,20 +203,27 @@ def main() -> None:
         ("unpaired, participant means", "unpaired", "participant_means"),
         ("after (paired, participant means)", "paired", "participant_means"),
     ]
+    for design in ("unpaired", "paired"):
+        if design in figures:
+            d = figures[design]
+            print(f"{design}: {d['draws']} draws (seeds {d['seeds']}), {d['excluded']} excluded")
     for key in METRICS:
-        for c in [c for c in conditions if c != figures["reference"]]:
+        for c in figures.get("paired", figures.get("unpaired", {}))["effects"]["trial_means"][key]:
             for label, design, kind in rows:
+                if design not in figures:
+                    continue
                 e = figures[design]["effects"][kind][key][c]
                 if e["median"] is None:
                     continue
                 print(
-                    f"{key:38} {c:6} {label:34} {e['median']:+7.1%} "
+                    f"{key:38} {c:4} {label:34} {e['median']:+7.1%} "
                     f"[{e['low']:+7.1%}, {e['high']:+7.1%}]"
                 )
-    for key in METRICS:
-        for c, sd in figures["paired"]["sd_of_difference"][key].items():
-            before = figures["unpaired"]["sd_of_difference"][key][c]
-            print(f"sd over draws of {c} - C1, {key}: unpaired {before:.4g}, paired {sd:.4g}")
+    if "paired" in figures and "unpaired" in figures:
+        for key in METRICS:
+            for c, sd in figures["paired"]["sd_of_difference"][key].items():
+                before = figures["unpaired"]["sd_of_difference"][key][c]
+                print(f"sd over draws of {c} - {reference}, {key}: unpaired {before}, paired {sd}")
 
 
 if __name__ == "__main__":
