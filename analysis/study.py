@@ -522,6 +522,7 @@ REFERENCE = "C1"
 
 
 def reference_condition(conditions: Sequence[str]) -> str:
+    """The condition a study's effects are relative to: REFERENCE if it has it, else its first."""
     return REFERENCE if REFERENCE in conditions else conditions[0]
 
 

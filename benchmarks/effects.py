@@ -165,6 +165,38 @@ def measure(
     return records
 
 
+LABELS = {
+    "effort_driving_j": "E_h^tot Driving",
+    "peak_osc_amplitude_contact_mps": "A_f^max Contact, Hann",
+    "peak_osc_amplitude_contact_boxcar_mps": "A_f^max Contact, plain FFT",
+}
+
+
+def _cell(e: dict[str, Any]) -> str:
+    if e["median"] is None:
+        return "-"
+    return f"{e['median']:+.0%} [{e['low']:+.0%}, {e['high']:+.0%}]".replace("%", " %")
+
+
+def markdown(figures: dict[str, Any]) -> str:
+    """The before/after table: per metric and condition, the median [2.5 %, 97.5 %] change."""
+    columns = [
+        ("before: unpaired, means over trials", "unpaired", "trial_means"),
+        ("unpaired, participant means", "unpaired", "participant_means"),
+        ("after: paired, participant means", "paired", "participant_means"),
+    ]
+    columns = [c for c in columns if c[1] in figures]
+    ref = figures["reference"]
+    head = ["metric", "vs " + ref] + [c[0] for c in columns]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    first = figures[columns[0][1]]["effects"][columns[0][2]]
+    for key in METRICS:
+        for c in first[key]:
+            cells = [_cell(figures[d]["effects"][kind][key][c]) for _, d, kind in columns]
+            lines.append("| " + " | ".join([LABELS[key], c, *cells]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--preset", default="paper-testing")
@@ -177,6 +209,7 @@ def main() -> None:
     p.add_argument("--log", type=Path, help="append each draw's figures here (JSON lines)")
     p.add_argument("--from-log", type=Path, help="summarise this log instead of simulating")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--markdown", action="store_true", help="print docs/simulation.md's table")
     args = p.parse_args()
     conditions = tuple(c.strip() for c in args.conditions.split(","))
     if args.from_log is not None:
@@ -197,6 +230,9 @@ def main() -> None:
     figures = {"reference": reference, **effects_over_draws(records, reference)}
     if args.json:
         print(json.dumps(figures, indent=1))
+        return
+    if args.markdown:
+        print(markdown(figures), end="")
         return
     rows = [
         ("before (unpaired, trial means)", "unpaired", "trial_means"),

@@ -95,19 +95,50 @@ def test_paired_trials_share_their_noise() -> None:
         assert (i[:, 0].tobytes() == i[:, 1].tobytes()) == paired
 
 
+TINY = preset(
+    "paper-testing",
+    participants=3,
+    reps=2,
+    profile="fast",
+    conditions=("C1", "C2"),
+    paired=True,
+    seed=5,
+)
+"""3 fast participants (the same person: no between-participant spread) x 2 reps of C1 and C2,
+paired (12 trials)."""
+
+
 @pytest.fixture(scope="module")
 def tiny() -> StudyResult:
-    """3 fast participants x 2 reps of C1 and FO200, paired (12 trials)."""
-    spec = preset(
-        "paper-testing",
-        participants=3,
-        reps=2,
-        profile="fast",
-        conditions=("C1", "FO200"),
-        paired=True,
-        seed=5,
-    )
-    return simulate_study(spec, jobs=1)
+    return simulate_study(TINY, jobs=1)
+
+
+@pytest.fixture(scope="module")
+def tiny_unpaired() -> StudyResult:
+    return simulate_study(replace(TINY, paired=False), jobs=1)
+
+
+def _effort_differences(result: StudyResult) -> list[float]:
+    """E_h^tot of C2 minus C1 for each participant's repetition r (J)."""
+    effort = {
+        (t.participant, t.rep, t.condition): r["effort_driving_j"]
+        for t, r in zip(result.plan.trials, result.rows, strict=True)
+    }
+    return [
+        effort[(p, k, "C2")] - effort[(p, k, "C1")] for p in ("P01", "P02", "P03") for k in (1, 2)
+    ]
+
+
+def test_pairing_reduces_the_variance_of_the_effort_difference(
+    tiny: StudyResult, tiny_unpaired: StudyResult
+) -> None:
+    """Common random numbers: a C2 trial and its C1 twin meet the same intent and noise, so
+    their difference spreads less than that of two independent trials (the same people, plan
+    and order; only the trial draws differ)."""
+    assert all(r["valid"] for r in tiny.rows + tiny_unpaired.rows)
+    paired = np.var(_effort_differences(tiny), ddof=1)
+    unpaired = np.var(_effort_differences(tiny_unpaired), ddof=1)
+    assert paired < 0.5 * unpaired
 
 
 def test_the_summary_is_participant_means_with_t_intervals(
@@ -120,7 +151,7 @@ def test_the_summary_is_participant_means_with_t_intervals(
     plan = result.plan
     rows = result.rows
     assert all(r["valid"] for r in rows)
-    for cond in ("C1", "FO200"):
+    for cond in ("C1", "C2"):
         cell = summary["conditions"][cond]
         assert cell["n"] == 6 and cell["n_participants"] == 3 and cell["excluded"] == []
         for key in SUMMARY_KEYS:
@@ -139,8 +170,8 @@ def test_the_summary_is_participant_means_with_t_intervals(
             # Every participant has two trials per condition: the two means agree here.
             assert mean == pytest.approx(np.mean(trials), rel=1e-12)
     for key in SUMMARY_KEYS:
-        c1, fo = summary["conditions"]["C1"][key], summary["conditions"]["FO200"][key]
-        assert summary["effects"][key]["FO200"] == pytest.approx((fo - c1) / c1, rel=1e-12)
+        c1, c2 = summary["conditions"]["C1"][key], summary["conditions"]["C2"][key]
+        assert summary["effects"][key]["C2"] == pytest.approx((c2 - c1) / c1, rel=1e-12)
         assert summary["effects"][key]["C1"] == 0.0
 
 
@@ -183,7 +214,7 @@ def test_excluded_trials_are_listed_with_their_reason_and_left_out(tiny: StudyRe
     assert listed[plan.trials[short].trial_id].startswith("metrics: Contact segment too short")
     assert {e["participant"] for e in cell["excluded"]} == {"P01", "P02"}
     assert cell["n"] == 4 and cell["n_participants"] == 3
-    assert summary["conditions"]["FO200"]["excluded"] == []
+    assert summary["conditions"]["C2"]["excluded"] == []
     kept = [
         (t.participant, r["effort_driving_j"])
         for i, (t, r) in enumerate(zip(plan.trials, result.rows, strict=True))
