@@ -324,9 +324,7 @@ def calibration_markdown(seed: int) -> tuple[str, dict[str, Any]]:
                 f"{row['max_depth_mm']:.3g}",
             ]
         )
-    out.append(
-        f"\nThe testing study's effects (oracle labels, seed {seed}, participant means):\n"
-    )
+    out.append(f"\nThe testing study's effects (oracle labels, seed {seed}, participant means):\n")
     out.append(
         _table(
             [
