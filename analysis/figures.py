@@ -305,8 +305,58 @@ def draw_effects_figure(
     return fig
 
 
+def effect_vs_parameter_figure(
+    param: str,
+    values: Sequence[Any],
+    metrics: Sequence[tuple[str, str]],
+    series: Mapping[str, Mapping[str, Mapping[Any, Sequence[float]]]],
+    reference: str,
+) -> Any:
+    """A sweep's condition effects against one swept parameter: per metric (a panel) and
+    condition, every cell's and draw's relative change against the reference at each value of
+    `param` (dots; the other swept parameters pooled) and the median at each value (line).
+    Numbers are placed at their value, anything else in the given order; the axis is linear
+    within +-100 % and logarithmic beyond (as draw_effects_figure).
+
+    series: {metric: {condition: {value: [change per cell and draw]}}}.
+    """
+    numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in values)
+    xs = [float(v) for v in values] if numeric else list(range(len(values)))
+    span = (max(xs) - min(xs)) or 1.0
+    fig, axes = _figure(3.2 * len(metrics), 3.8, 1, len(metrics), sharey=True)
+    rng = np.random.default_rng(0)  # a fixed horizontal jitter: reruns give the same SVG
+    for ax, (key, title) in zip(axes[0], metrics, strict=True):
+        conds = list(series.get(key, {}))
+        for i, c in enumerate(conds):
+            mids_x, mids = [], []
+            for x, v in zip(xs, values, strict=True):
+                got = np.array(series[key][c].get(v, []), dtype=np.float64) * 100
+                if got.size == 0:
+                    continue
+                jitter = rng.uniform(-0.02, 0.02, got.size) * span
+                ax.plot(x + jitter, got, "o", ms=3.5, color=colour(i), alpha=0.6)
+                mids_x.append(x)
+                mids.append(float(np.median(got)))
+            ax.plot(mids_x, mids, "-", color=colour(i), lw=1.5, label=c)
+        ax.axhline(0.0, color="0.6", lw=0.8, ls="--")
+        ax.set_yscale("symlog", linthresh=100.0, linscale=2.0)
+        ticks = [-100, -50, -25, 0, 25, 50, 100, 300, 1000, 3000]
+        ax.set_yticks(ticks, [f"{t:+d}" if t else "0" for t in ticks])
+        ax.grid(axis="y", color="0.9", lw=0.6)
+        if not numeric:
+            ax.set_xticks(xs, [str(v) for v in values])
+        ax.set_xlabel(param)
+        ax.set_title(title, fontsize=10)
+        if conds:
+            ax.legend(fontsize=8)
+    axes[0, 0].set_ylabel(f"change against {reference} [%]")
+    fig.suptitle(f"Effects against {param}: per cell and draw (dots), median (line)", fontsize=10)
+    return fig
+
+
 __all__ = [
     "draw_effects_figure",
+    "effect_vs_parameter_figure",
     "metric_bars_figure",
     "passivity_figure",
     "render",

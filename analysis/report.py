@@ -357,4 +357,67 @@ def report_html(a: StudyAnalysis) -> str:
     return "\n".join(parts)
 
 
-__all__ = ["main_table", "paper_table", "report_html"]
+def _effect_cell(e: dict[str, Any]) -> str:
+    if e["median"] is None:
+        return "–"
+    if e["n"] < 2:
+        return _pct(e["median"])
+    return f"{_pct(e['median'])} [{_pct(e['low'])}, {_pct(e['high'])}]"
+
+
+def sweep_report_html(
+    spec: dict[str, Any], document: dict[str, Any], figures: dict[str, tuple[str, bytes]]
+) -> str:
+    """A sweep's report as one HTML document: the spec, per cell its parameters, valid and
+    excluded trials and effects (median [2.5 %, 97.5 %] over draws), and the effect-vs-
+    parameter figures. spec: Sweep.to_dict(); document: analysis.sweep.run_sweep's;
+    figures: {name: (parameter, PNG bytes)}."""
+    from analysis.study import EFFECT_FIGURE_METRICS
+    from controller import __version__
+
+    cells = document["cells"]
+    params = list(spec["vary"])
+    parts = [
+        "<!doctype html><html lang=en><meta charset=utf-8>",
+        f"<title>phrilab sweep report</title><style>{_CSS}</style>",
+        "<h1>Sweep report</h1>",
+        f"<p class=meta>{len(cells)} cells x {spec['draws']} draws · engine "
+        f"{_e(document['engine'])} · phrilab {_e(__version__)}</p>",
+        "<h2>Spec</h2>",
+        _table(
+            ["", "parameter", "value(s)"],
+            [["base", _e(k), _e(v)] for k, v in spec["base"].items()]
+            + [["vary", _e(k), _e(", ".join(map(str, v)))] for k, v in spec["vary"].items()]
+            + [["", "draws", _e(spec["draws"])]],
+            left=3,
+        ),
+        "<h2>Cells</h2>",
+        "<p>Change of each condition's population mean against the reference: the median "
+        "and 2.5-97.5 % over draws; trials: valid (excluded) over all draws.</p>",
+    ]
+    head = ["cell", *map(_e, params), "condition", "trials"]
+    head += [_e(title) for _, title in EFFECT_FIGURE_METRICS]
+    rows = []
+    for i, cell in enumerate(cells):
+        for name, c in cell["conditions"].items():
+            effects = [
+                "ref." if name == cell["reference"] else _effect_cell(cell["effects"][k][name])
+                for k, _ in EFFECT_FIGURE_METRICS
+            ]
+            rows.append(
+                [str(i), *(_e(cell["params"][p]) for p in params), _e(name),
+                 f"{c['n']} ({len(c['excluded'])})", *effects]
+            )  # fmt: skip
+    parts.append(_table(head, rows, left=len(params) + 2))
+    parts.append("<h2>Figures</h2>")
+    for name, (param, png) in figures.items():
+        caption = (
+            f"Each cell's and draw's change against the reference at each value of {param} "
+            "(the other swept parameters pooled), and its median."
+        )
+        parts.append(_figure_html(name, f"Effects against {param}", caption, png))
+    parts.append("</html>")
+    return "\n".join(parts)
+
+
+__all__ = ["main_table", "paper_table", "report_html", "sweep_report_html"]

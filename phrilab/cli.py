@@ -26,6 +26,7 @@ VERBS: dict[str, str] = {
     "stability": "critical damping and stability map of the Contact phase",
     "metrics": "the paper's metrics for one trial",
     "simulate": "simulate a whole study (participants x conditions x repetitions)",
+    "sweep": "a grid of simulated studies (cells x draws), resumable, local or on Ray",
     "analyze": "a study's statistics, figures and report (simulated, database or export)",
     "conditions": "list or validate admittance conditions",
     "train": "train the subtask classifier",
