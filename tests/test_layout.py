@@ -50,6 +50,17 @@ def test_no_module_imports_what_its_role_forbids(package: str, forbidden: tuple[
     assert bad == {}
 
 
+RAY_ALLOWED = {"analysis/sweep_ray.py", "benchmarks/sweep.py", "tests/test_sweep.py"}
+"""Ray is the sweep's optional engine: only its module (and its benchmark and test) import it."""
+
+
+def test_only_the_ray_engine_imports_ray() -> None:
+    files = [f for p in ("phrilab", "controller", "server", "analysis", "benchmarks", "tests")
+             for f in sorted((ROOT / p).rglob("*.py"))]  # fmt: skip
+    users = {str(f.relative_to(ROOT)) for f in files if "ray" in _imports(f)}
+    assert users <= RAY_ALLOWED and "analysis/sweep_ray.py" in users
+
+
 def test_every_controller_module_loads_numpy_alone() -> None:
     """Each controller module (and the CLI's `controller` and `sim-robot` verbs) imported on
     its own in a fresh interpreter: none of the forbidden packages ends up in sys.modules."""
