@@ -103,6 +103,7 @@ def test_the_grid_is_every_combination_over_the_base(tmp_path: Path) -> None:
 def ray_instance() -> Iterator[Any]:
     """One real local Ray instance for the module (2 CPUs, no dashboard)."""
     import ray  # in requirements.lock: make test installs it
+
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
