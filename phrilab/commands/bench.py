@@ -18,6 +18,7 @@ BENCHES: dict[str, str] = {
     "loop": "the real-time loop against the sim plant while another process reads the stream",
     "stream": "shared-memory stream latency, writer -> reader in another process",
     "sim": "real-time factor of a batched simulated study",
+    "sweep": "sweep cells per minute, local pool against a local Ray, and Ray's overhead per task",
     "infer": "classifier inference per window: numpy path against torch eager",
     "prompt": "prompt latency, controller phase event -> page update in a real browser",
     "export": "export time of a simulated 144-trial study",
