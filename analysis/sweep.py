@@ -435,7 +435,8 @@ def write_results(sweep: Sweep, document: dict[str, Any], dest: Path) -> list[Pa
     fd, tmp = tempfile.mkstemp(prefix=".cells.parquet.", dir=dest)
     os.close(fd)
     try:
-        pq.write_table(pa.Table.from_pylist(rows), tmp)
+        columns = list(dict.fromkeys(k for r in rows for k in r))  # cells may differ in conditions
+        pq.write_table(pa.Table.from_pylist([{k: r.get(k) for k in columns} for r in rows]), tmp)
         os.replace(tmp, dest / "cells.parquet")
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -163,8 +163,8 @@ def _phrilab(*args: str) -> list[str]:
 def test_a_killed_sweep_continues_where_it_stopped(tmp_path: Path) -> None:
     spec_file = tmp_path / "sweep.toml"
     spec_file.write_text(
-        "draws = 1\n[base]\nparticipants = 1\nreps = 1\nconditions = 'C1,C3'\n"
-        "profile = 'fast'\nsurface = 0.05\n[vary]\nrpm = [2000, 3000, 4500]\n"
+        "draws = 1\n[base]\nparticipants = 1\nreps = 1\n"
+        "profile = 'fast'\nsurface = 0.05\n[vary]\nconditions = ['C1,C3', 'C1', 'C3']\n"
     )
     out = tmp_path / "out"
     cells = out / "cells"
@@ -186,14 +186,16 @@ def test_a_killed_sweep_continues_where_it_stopped(tmp_path: Path) -> None:
     )
     document = json.loads(done.stdout)  # nothing but the document on stdout
     assert document["resumed"] == len(first)
-    assert [c["params"]["rpm"] for c in document["cells"]] == [2000.0, 3000.0, 4500.0]
+    assert [c["params"]["conditions"] for c in document["cells"]] == ["C1,C3", "C1", "C3"]
+    assert [c["reference"] for c in document["cells"]] == ["C1", "C1", "C3"]
     for name, stamp in first.items():
         assert (cells / name).stat().st_mtime_ns == stamp  # not recomputed
     assert len(list(cells.glob("*.json"))) == 3
 
     import pyarrow.parquet as pq
 
-    assert pq.read_table(out / "cells.parquet").num_rows == 3
+    rows = pq.read_table(out / "cells.parquet").to_pylist()  # cells with other conditions
+    assert [(r["C1.n"], r["C3.n"]) for r in rows] == [(1, 1), (1, None), (None, 1)]
 
 
 def test_a_folder_that_is_not_a_sweep_is_refused(tmp_path: Path) -> None:
