@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         }
     )
     out: dict[str, Any] = {"cells": args.cells, "draws": args.draws, "cpus": cpus}
+    out["load_average_before"] = os.getloadavg()[0]  # the host's: other work shares the CPUs
     with tempfile.TemporaryDirectory(prefix="phrilab-bench-sweep-") as tmp:
         t0 = time.perf_counter()
         local = run_sweep(sweep, Path(tmp) / "local", "local", jobs=cpus)
@@ -97,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
             out["noop_in_flight_ms"] = (time.perf_counter() - t0) / 500 * 1e3
         finally:
             ray.shutdown()
+    out["load_average_after"] = os.getloadavg()[0]
     out["local_cells_per_min"] = args.cells / out["local_wall_s"] * 60
     out["ray_cells_per_min"] = args.cells / out["ray_wall_s"] * 60
     if args.json:
@@ -104,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(
         f"{args.cells} cells x {args.draws} draws ({args.participants} participant(s), C1+C3), "
-        f"{cpus} CPUs; same numbers on both: {out['same_numbers']}\n"
+        f"{cpus} CPUs; same numbers on both: {out['same_numbers']}; load average "
+        f"{out['load_average_before']:.1f} before, {out['load_average_after']:.1f} after\n"
         f"  local: {out['local_cells_per_min']:.1f} cells/min ({out['local_wall_s']:.1f} s)\n"
         f"  ray:   {out['ray_cells_per_min']:.1f} cells/min ({out['ray_wall_s']:.1f} s; "
         f"start-up {out['ray_start_s']:.1f} s apart)\n"
