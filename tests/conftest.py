@@ -5,6 +5,7 @@ file starts once per test session (see tests/pg.py).
   (skipped only when the PostgreSQL binaries are missing; `make test` installs them).
 - `db_url`: an empty database, once per backend (`sqlite`, `postgres` marked `postgres`).
 - `engine`, `dbsession`: that database migrated to head, an engine and a session on it.
+- `clean_environment`: no PHRILAB_* variables, an empty working directory (settings tests).
 """
 
 from __future__ import annotations
@@ -19,6 +20,19 @@ if TYPE_CHECKING:  # imported in the fixtures: tests that need no database do no
     from pg import PostgresServer
     from sqlalchemy import Engine
     from sqlalchemy.orm import Session
+
+
+@pytest.fixture
+def clean_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """No PHRILAB_* variables and an empty working directory (no stray .env): the settings
+    are the defaults and what the test sets."""
+    import os
+
+    for key in list(os.environ):
+        if key.startswith("PHRILAB_"):
+            monkeypatch.delenv(key)
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
 
 
 @pytest.fixture(scope="session")
@@ -98,6 +112,7 @@ class ServeProcess:
         extra: list[str] | None = None,
         token: str | None = TOKEN,
         port: int | None = None,
+        env: dict[str, str] | None = None,
     ) -> None:
         import socket
 
@@ -109,6 +124,8 @@ class ServeProcess:
         self.data_dir = Path(data_dir)
         self.database_url = database_url
         self.token = token
+        self.env = dict(env or {})
+        """PHRILAB_* variables of its own (the test's environment's are not passed on)."""
         self.extra = (
             extra
             if extra is not None
@@ -156,6 +173,7 @@ class ServeProcess:
         env = {k: v for k, v in os.environ.items() if not k.startswith("PHRILAB_")}
         if self.token is not None:
             env["PHRILAB_OPERATOR_TOKEN"] = self.token
+        env.update(self.env)
         self.starts += 1
         self.out_path = self.data_dir.parent / f"serve-{self.port}-{self.starts}.out"
         self.err_path = self.data_dir.parent / f"serve-{self.port}-{self.starts}.err"

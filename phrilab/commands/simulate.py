@@ -42,6 +42,7 @@ from analysis.study import (
     summarize,
     write_study,
 )
+from controller.drivers.sim import PARTICIPANTS
 from controller.errors import InputError
 
 
@@ -60,7 +61,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, metavar="HZ", help="loop rate: 500 or 1000")
     parser.add_argument("--surface", type=float, metavar="M", help="workpiece distance, m")
     parser.add_argument(
-        "--profile", choices=("population", "fast"), help="participants: drawn, or the fast one"
+        "--profile", choices=PARTICIPANTS, help="participants: drawn, or the fast one"
     )
     parser.add_argument(
         "--population", metavar="NAME", help="participants' population: testing, training, hesitant"
