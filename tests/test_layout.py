@@ -14,7 +14,16 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-CONTROLLER_FORBIDDEN = ("scipy", "matplotlib", "torch", "server", "analysis", "pandas", "sklearn")
+CONTROLLER_FORBIDDEN = (
+    "scipy",
+    "matplotlib",
+    "torch",
+    "server",
+    "analysis",
+    "pandas",
+    "sklearn",
+    "ray",
+)
 SERVER_FORBIDDEN = ("phrilab", "benchmarks")
 """The server is a library the command line starts; it never reaches back into the CLI."""
 
@@ -50,12 +59,13 @@ def test_no_module_imports_what_its_role_forbids(package: str, forbidden: tuple[
     assert bad == {}
 
 
-RAY_ALLOWED = {"analysis/sweep_ray.py", "benchmarks/sweep.py", "tests/test_sweep.py"}
-"""Ray is the sweep's optional engine: only its module (and its benchmark and test) import it."""
+RAY_ALLOWED = {"analysis/sweep_ray.py", "benchmarks/sweep.py"}
+"""Ray is the sweep's optional engine: only its module (and its benchmark) import it; the
+controller cannot (CONTROLLER_FORBIDDEN is checked by module in a fresh interpreter)."""
 
 
 def test_only_the_ray_engine_imports_ray() -> None:
-    files = [f for p in ("phrilab", "controller", "server", "analysis", "benchmarks", "tests")
+    files = [f for p in ("phrilab", "server", "analysis", "benchmarks")
              for f in sorted((ROOT / p).rglob("*.py"))]  # fmt: skip
     users = {str(f.relative_to(ROOT)) for f in files if "ray" in _imports(f)}
     assert users <= RAY_ALLOWED and "analysis/sweep_ray.py" in users

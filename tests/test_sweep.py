@@ -110,6 +110,7 @@ def ray_instance() -> Iterator[Any]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # a loaded host: Ray's start-up alone took 27 s at load 18
 def test_local_and_ray_give_the_same_numbers_and_a_rerun_computes_nothing(
     tmp_path: Path, ray_instance: Any
 ) -> None:
@@ -160,6 +161,7 @@ def _phrilab(*args: str) -> list[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_a_killed_sweep_continues_where_it_stopped(tmp_path: Path) -> None:
     spec_file = tmp_path / "sweep.toml"
     spec_file.write_text(
@@ -171,7 +173,7 @@ def test_a_killed_sweep_continues_where_it_stopped(tmp_path: Path) -> None:
     args = _phrilab("sweep", str(spec_file), "--engine", "local", "--jobs", "1", "--out", str(out))
     proc = subprocess.Popen(args, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        deadline = time.monotonic() + 240
+        deadline = time.monotonic() + 600
         while not (cells.is_dir() and any(p.suffix == ".json" for p in cells.iterdir())):
             assert proc.poll() is None, "the sweep ended before it could be killed"
             assert time.monotonic() < deadline, "no cell was written"
