@@ -147,6 +147,23 @@ class LiveViewLink(BaseModel):
     url: str
 
 
+class Storage(BaseModel):
+    """Whether the database takes the recorder's writes (the console's Storage pill)."""
+
+    ok: bool
+    since: str | None = None
+    """When writes began to fail (ISO 8601 UTC)."""
+    error: str | None = None
+    """The newest database error."""
+    failures: int = 0
+    """Failed attempts since the last write that went through."""
+    waiting_records: int = 0
+    """Samples held in memory until the database takes them."""
+    waiting_events: int = 0
+    waiting_items: int = 0
+    """Trial starts and finishes to apply again."""
+
+
 class State(ServerMessage):
     """server -> console, 10 times a second while a console is connected."""
 
@@ -167,6 +184,9 @@ class State(ServerMessage):
     """The recorder's counters (Recorder.stats())."""
     liveview: LiveViewLink | None
     """The live view's address, when it runs."""
+    storage: Storage = Storage(ok=True)
+    """Whether the recorder's database writes go through (a storage fault strands nothing:
+    what waits is written once the database takes it)."""
 
 
 class Hello(ServerMessage):

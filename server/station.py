@@ -41,6 +41,7 @@ from server.messages import (
     Prompt,
     PromptMirror,
     State,
+    Storage,
     json_safe,
 )
 from server.migrate import require_head
@@ -265,6 +266,7 @@ class Station:
             prompt=self.prompts.current,
             recorder=state["recorder"],
             liveview=LiveViewLink(url=self.liveview.url) if self.liveview is not None else None,
+            storage=Storage.model_validate(state["recorder"]["storage"]),
         )
 
     async def _state_loop(self) -> None:

@@ -613,3 +613,43 @@ def test_phases_come_from_whichever_of_record_or_event_is_first() -> None:
     tracker.seed(recs[:50])  # attaching: where the stream is, no change reported
     assert (tracker.phase, len(changes)) == (2, len(PHASES) - 1)
     assert tracker.current(recs[49]).previous == -1
+
+
+def test_a_trial_finished_while_storage_is_down_is_finished_once_it_is_back(
+    engine: Any,
+    trial_id: int,
+    writer: Callable[..., StreamWriter],
+    make_recorder: Callable[..., Recorder],
+    tmp_path: Path,
+) -> None:
+    """Issue 15, failure 1: a database that refuses writes (here: one without tables, which
+    fails fast like a full disk or a read-only file) when the controller faults the trial.
+    The recorder keeps the finish and applies it again: the trial ends `faulted`, with every
+    sample, as soon as the database is back; meanwhile `storage()` says it is down."""
+    from server.db import make_engine
+
+    listener = Collect()
+    recorder = make_recorder(listener=listener)
+    recorder.start()
+    w = writer()
+    attached(recorder, w)
+    recorder.open_trial(trial_id, None)
+    recs = script(trial_id)[: DONE_AT + 1]
+    recs["phase"][-1] = int(TrialPhase.FAULTED)
+    wait_for(lambda: recorder.sync(timeout_s=1.0))
+    good = recorder.writer.store.sessions
+    gone = make_engine(f"sqlite:///{tmp_path / 'no-tables.db'}")
+    recorder.writer.store.sessions = make_sessionmaker(gone)  # storage fails mid-trial
+    publish(w, recs)
+    wait_for(lambda: not recorder.storage()["ok"])
+    time.sleep(1.0)  # the finish was attempted (and failed) meanwhile
+    down = recorder.storage()
+    assert down["since"] and down["error"] and down["waiting_items"] + down["waiting_records"]
+    assert trial_row(engine, trial_id).status is TrialStatus.ARMED
+    recorder.writer.store.sessions = good  # storage back
+    done = wait_for(lambda: finished(engine, trial_id), timeout_s=10.0)
+    gone.dispose()
+    assert done.status is TrialStatus.FAULTED and done.ended_at is not None
+    assert stored(engine, trial_id).tobytes() == recs.tobytes()
+    assert listener.updates[-1] == (trial_id, TrialStatus.FAULTED)
+    assert wait_for(lambda: recorder.storage()["ok"])

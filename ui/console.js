@@ -70,7 +70,7 @@ function updateLink() {
   lost.hidden = status !== "lost";
   if (status !== "open") {
     // Without the link nothing about the station is known: say so rather than show old values.
-    for (const [pill, text] of [["pill-controller", "controller-text"], ["pill-safety", "safety-text"]]) {
+    for (const [pill, text] of [["pill-controller", "controller-text"], ["pill-safety", "safety-text"], ["pill-storage", "storage-text"]]) {
       setText($(text), "unknown");
       tone($(pill), "warn");
     }
@@ -126,6 +126,8 @@ function updateHeader(snap) {
   }
   reset.hidden = !(controller.reachable && latched);
 
+  updateStorage(snap.storage);
+
   const trial = snap.trial;
   const sess = snap.session;
   const lv = snap.live || {};
@@ -149,6 +151,27 @@ function updateHeader(snap) {
   const link = $("liveview-link");
   link.hidden = !viewUrl;
   if (viewUrl) setAttr(link, "href", viewUrl);
+}
+
+/** The Storage pill: the recorder's database writes going through, or failing since when. */
+function updateStorage(storage) {
+  const pill = $("pill-storage");
+  if (!storage) {
+    setText($("storage-text"), "–");
+    tone(pill, "idle");
+    return;
+  }
+  if (storage.ok) {
+    setText($("storage-text"), "OK");
+    setAttr(pill, "title", "The database takes the recorder's writes");
+    tone(pill, "ok");
+    return;
+  }
+  const since = storage.since ? new Date(storage.since).toLocaleTimeString() : "";
+  const waiting = storage.waiting_records + storage.waiting_events + storage.waiting_items;
+  setText($("storage-text"), `DOWN since ${since} · ${waiting} waiting`);
+  setAttr(pill, "title", `Database writes fail: ${storage.error || "unknown error"}. Nothing is lost: samples wait in memory and in the trial log, and are written when storage is back.`);
+  tone(pill, "danger");
 }
 
 /** The viser live view's address, wherever the server puts it. */

@@ -211,4 +211,9 @@ class Recorder:
             "last_flush_ms": round(self.writer.last_flush_ms, 3),
             "reader_priority": reader.priority,
             "last_error": self.errors.text,
+            "storage": self.writer.storage(),
         }
+
+    def storage(self) -> dict[str, Any]:
+        """Whether the database takes the writer's writes now (Writer.storage)."""
+        return self.writer.storage()
