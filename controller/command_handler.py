@@ -153,6 +153,10 @@ class CommandHandler:
             return self._load_model(cmd.path).info
         prepared = None
         if isinstance(cmd, ArmRequest):  # everything that allocates, done here
+            try:  # the station's physical bounds, whoever sent the condition
+                self.cfg.limits.check_condition(cmd.condition, cmd.target_depth_m)
+            except InputError as exc:
+                raise CommandInvalid(f"arm command: {exc}") from None
             if cmd.resolved_source == "model":
                 assert cmd.model is not None
                 self._load_model(cmd.model)

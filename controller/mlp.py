@@ -184,6 +184,8 @@ def model_from_bytes(data: bytes, name: str = "model", rate_hz: float | None = N
         header = json.loads(data[_PREFIX.size : _PREFIX.size + hlen].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise InputError(f"{name}: corrupt model header") from None
+    except RecursionError:  # a header nested thousands deep: no real model's
+        raise InputError(f"{name}: corrupt model header (nested too deep)") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         raise InputError(f"{name}: header is not a {FORMAT_NAME} header")
     blob = memoryview(data)[_PREFIX.size + hlen :]

@@ -306,25 +306,40 @@ class Controller:
         return 0
 
     def safe_stop(self) -> None:
-        """Robot to a stop first, then everything else down."""
-        self.loop.safety.estop(slice(None), "controller shutting down")
-        self.finish_trial(TrialPhase.ABORTED, "controller shutting down")
+        """Robot to a stop first, then everything else down. Each step runs whatever the
+        steps before it raised (a read-only or full data directory, a sensor gone): the robot,
+        the sensors and the stream are always released; the errors are logged, the first one
+        re-raised at the end."""
+        errors: list[BaseException] = []
+
+        def step(what: str, action: Callable[[], object]) -> None:
+            try:
+                action()
+            except Exception as exc:  # the next step must still run
+                errors.append(exc)
+                self._log(f"phrilab controller: safe stop, {what}: {exc!r}")
+
+        step("e-stop", lambda: self.loop.safety.estop(slice(None), "controller shutting down"))
+        step("trial", lambda: self.finish_trial(TrialPhase.ABORTED, "controller shutting down"))
         for _ in range(3):
             try:
                 self.cycle_once()
             except PhrilabError:
                 break
-        release_realtime()
+            except Exception as exc:
+                errors.append(exc)
+                self._log(f"phrilab controller: safe stop, last cycles: {exc!r}")
+                break
+        step("real-time grants", release_realtime)
         self.commands.stop.set()
-        self.trial_log.stop()
-        self.channel.close()
-        try:
-            self.robot.disconnect()
-        finally:
-            if self.sensors is not None:
-                for s in self.sensors:
-                    s.disconnect()
-            self.stream.close()
+        step("trial log", self.trial_log.stop)
+        step("command channel", self.channel.close)
+        step("robot", self.robot.disconnect)
+        for sensor in self.sensors or ():
+            step("force sensor", sensor.disconnect)
+        step("stream", self.stream.close)
+        if errors:
+            raise errors[0]
 
     def request_stop(self, *_: object) -> None:
         """SIGTERM / SIGINT handler. It takes no lock: it runs between two bytecodes of the

@@ -23,7 +23,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from controller.conditions import Condition
 from controller.errors import InputError
+from controller.subtask import NAMES as SUBTASKS
 from controller.wire import STOPPING_FLAGS, SafetyFlag
 from controller.xp import VECTOR, Bits, Mask, Namespace, Value
 
@@ -46,13 +48,34 @@ class SafetyLimits:
     x_max_m: float = 0.45
     passivity_tolerance_j: float = 0.05
     depth_wall_per_s: float = 200.0  # beyond the depth limit: back out at this x the excess
+    # The physical range of what a trial may be armed with (protocols and arms outside it are
+    # refused): admittance mass, damping, fractional order, ramp time and target depth.
+    m_min: float = 1.0
+    m_max: float = 500.0
+    b_min_nspm: float = 10.0
+    b_max_nspm: float = 10_000.0
+    alpha_min: float = 0.5
+    alpha_max: float = 1.0
+    t_w_max_s: float = 5.0
+    depth_min_m: float = 0.0005
+    depth_max_m: float = 0.05
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if not np.isfinite(value):
                 raise InputError(f"safety limit {f.name} must be finite, got {value!r}")
-        names = ("v_max_mps", "a_max_mps2", "f_max_n", "passivity_tolerance_j", "depth_wall_per_s")
+        names = (
+            "v_max_mps",
+            "a_max_mps2",
+            "f_max_n",
+            "passivity_tolerance_j",
+            "depth_wall_per_s",
+            "m_min",
+            "b_min_nspm",
+            "alpha_min",
+            "t_w_max_s",
+        )
         for name in names:
             if getattr(self, name) <= 0:
                 raise InputError(f"safety limit {name} must be > 0, got {getattr(self, name)!r}")
@@ -60,6 +83,49 @@ class SafetyLimits:
             raise InputError(
                 f"safety workspace needs x_min_m < x_max_m, got {self.x_min_m} >= {self.x_max_m}"
             )
+        for low, high in (("m_min", "m_max"), ("b_min_nspm", "b_max_nspm")):
+            if getattr(self, low) > getattr(self, high):
+                raise InputError(f"safety limits need {low} <= {high}")
+        if not self.alpha_min <= self.alpha_max <= 1.0:
+            raise InputError("safety limits need alpha_min <= alpha_max <= 1")
+        if not 0.0005 <= self.depth_min_m <= self.depth_max_m <= 0.05:
+            raise InputError("safety limits need 0.0005 <= depth_min_m <= depth_max_m <= 0.05 m")
+
+    def bounds(self) -> dict[str, tuple[float, float]]:
+        """Parameter -> (lowest, highest) a trial may be armed with."""
+        return {
+            "m": (self.m_min, self.m_max),
+            "b": (self.b_min_nspm, self.b_max_nspm),
+            "alpha": (self.alpha_min, self.alpha_max),
+            "t_w_s": (0.0, self.t_w_max_s),
+            "target_depth_m": (self.depth_min_m, self.depth_max_m),
+        }
+
+    def check_condition(
+        self, condition: Condition, target_depth_m: float | None = None, where: str = "condition"
+    ) -> None:
+        """InputError naming the field unless every value of the condition (each of its
+        schedule's m, b, alpha and its t_w) and the target depth lie within the bounds."""
+        bounds = self.bounds()
+        values: list[tuple[str, float]] = []
+        keys = ("start", "contact") if condition.schedule == "distance" else SUBTASKS
+        for name in ("m", "b", "alpha"):
+            table = condition.values(name)
+            if len(set(table)) == 1:
+                values.append((name, table[0]))
+            else:
+                values += [(f"{name}.{key}", v) for key, v in zip(keys, table, strict=True)]
+        values.append(("t_w_s", condition.t_w_s))
+        if target_depth_m is not None:
+            values.append(("target_depth_m", target_depth_m))
+        for field, value in values:
+            low, high = bounds[field.partition(".")[0]]
+            if not low <= value <= high:
+                key = "target_depth_m" if field == "target_depth_m" else f"{where}.{field}"
+                raise InputError(
+                    f"{key}: {value:g} is outside the station's bounds {low:g} .. {high:g} "
+                    "(safety settings)"
+                )
 
 
 class Safety:

@@ -8,18 +8,20 @@ one, is carried as a typed `ModelChoice` so the trial row records which model ra
 
 from __future__ import annotations
 
-import hashlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from controller.errors import InputError
-from server.models import Trial, active_model
+from server.models import ClassifierModel, Trial, active_model
 from server.registry import model_path
 from server.schemas import TrialArm
 
+HEX64 = re.compile(r"[0-9a-f]{64}")
 DETECT_SURFACE = "detect"
 """surface_x_m of an arm command whose surface the controller finds at Contact."""
 
@@ -32,8 +34,8 @@ class ModelChoice:
     """The file the controller loads (absolute)."""
     sha256: str
     """SHA-256 of the file, hex."""
-    model_id: int | None
-    """Its id in the registry (None: a file given by path)."""
+    model_id: int
+    """Its id in the registry."""
 
 
 @dataclass(frozen=True)
@@ -69,9 +71,43 @@ class ArmOrder:
         return {k: v for k, v in self.fields().items() if k != "condition"}
 
 
+def registered_model(s: Session, body: TrialArm) -> ClassifierModel:
+    """The registered model the request names: `model_id`, or `model` as a registered model's
+    id, SHA-256, its file in the registry (`<sha256>.phm`, what an arm event records) or its
+    name. Never a file the server would read: InputError naming the field otherwise."""
+    if body.model_id is not None:
+        row = s.get(ClassifierModel, body.model_id)
+        if row is None:
+            raise InputError(f"model_id: no registered model with id {body.model_id}")
+        return row
+    ref = (body.model or "").strip()
+    name = ref.rsplit("/", 1)[-1]
+    digest = name.removesuffix(".phm").lower()
+    if ref.isdigit() and len(ref) < 19:
+        row = s.get(ClassifierModel, int(ref))
+        if row is not None:
+            return row
+    if HEX64.fullmatch(digest):
+        row = s.scalar(select(ClassifierModel).where(ClassifierModel.sha256 == digest))
+        if row is not None:
+            return row
+    if "/" not in ref:
+        rows = s.scalars(select(ClassifierModel).where(ClassifierModel.name == ref)).all()
+        if len(rows) == 1:
+            return rows[0]
+        if len(rows) > 1:
+            raise InputError(
+                f"model: {len(rows)} registered models are named {ref!r}: give model_id"
+            )
+    raise InputError(
+        f"model: {ref[:80]!r} is not a registered model; the server loads no file by path: "
+        "register it (POST /api/models) and arm with its model_id"
+    )
+
+
 def arm_order(s: Session, trial: Trial, body: TrialArm, data_dir: Path) -> ArmOrder:
-    """The trial's arm command. The source: as given; else the registry's active model (or
-    the given model file); else the simulation's ground truth (oracle). InputError naming the
+    """The trial's arm command. The source: as given; else the registered model named (or the
+    registry's active one); else the simulation's ground truth (oracle). InputError naming the
     field the request or the condition lacks."""
     condition = trial.condition
     if condition.get("schedule") == "distance" and body.surface_x_m is None:
@@ -80,25 +116,19 @@ def arm_order(s: Session, trial: Trial, body: TrialArm, data_dir: Path) -> ArmOr
             "so arming needs the calibrated surface position"
         )
     registered = None
-    if body.source in (None, "model") and not body.model:
+    if body.model_id is not None or body.model:
+        registered = registered_model(s, body)
+    elif body.source in (None, "model"):
         registered = active_model(s)
-    source = body.source or ("model" if body.model or registered else "oracle")
+    source = body.source or ("model" if registered is not None else "oracle")
     model: ModelChoice | None = None
-    if source == "model" and registered is not None:
+    if source == "model":
+        if registered is None:
+            raise InputError("model_id: source 'model' needs a registered model (or an active one)")
         path = model_path(data_dir, registered).resolve()
         model = ModelChoice(path=path, sha256=registered.sha256, model_id=registered.id)
-    elif source == "model":
-        if not body.model:
-            raise InputError(
-                "model: source 'model' needs a model file (or an active registered model)"
-            )
-        path = Path(body.model)
-        if not path.is_file():
-            raise InputError(f"model: no model file {body.model!r}")
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()
-        model = ModelChoice(path=path.resolve(), sha256=digest, model_id=None)
-    elif body.model:
-        raise InputError(f"model: a model file needs source 'model', not {source!r}")
+    elif body.model_id is not None or body.model:
+        raise InputError(f"model_id: a model needs source 'model', not {source!r}")
     return ArmOrder(
         trial_id=trial.id,
         condition=condition,

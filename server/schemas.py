@@ -11,10 +11,12 @@ time is timezone-aware UTC. Condition snapshots are the canonical dicts of
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import UTC, datetime, timedelta
 from typing import Annotated, Any, Literal
 
+from annotated_types import Ge, Le
 from pydantic import (
+    AfterValidator,
     AwareDatetime,
     BaseModel,
     ConfigDict,
@@ -30,11 +32,48 @@ from pydantic import (
 from server.models import Handedness, SessionStatus, Sex, Subtask, TrialStatus
 from server.orders import MAX_SEED, OrderPolicy
 
+INT64_MAX = 2**63 - 1
+"""The largest integer the database holds (ids, offsets): larger ones are 422, never sent."""
+Id = Annotated[int, Ge(1), Le(INT64_MAX)]
+"""A database id."""
+
 ParticipantCode = Annotated[
     str,
-    StringConstraints(strip_whitespace=True, min_length=1, max_length=32, pattern=r"^[\w.-]+$"),
+    StringConstraints(
+        strip_whitespace=True, min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.-]+$"
+    ),
 ]
-"""A pseudonymous code: letters, digits, `_`, `.` and `-` (never a name)."""
+"""A pseudonymous code: ASCII letters, digits, `_`, `.` and `-` (never a name)."""
+
+CONSENT_EARLIEST = datetime(2000, 1, 1, tzinfo=UTC)
+"""The earliest consent date accepted."""
+CONSENT_AHEAD = timedelta(days=1)
+"""A consent date may lie at most this far in the future (clocks that disagree)."""
+
+
+def plausible_consent(value: datetime) -> datetime:
+    """A consent time from CONSENT_EARLIEST to now + CONSENT_AHEAD, as UTC (ValueError else,
+    also for a time that UTC cannot hold, such as 9999-12-31T23:59:59-14:00)."""
+    try:
+        utc = value.astimezone(UTC)
+    except (OverflowError, ValueError):
+        raise ValueError("is outside the range of dates that can be stored") from None
+    latest = datetime.now(UTC) + CONSENT_AHEAD
+    if not CONSENT_EARLIEST <= utc <= latest:
+        raise ValueError(
+            f"must lie between {CONSENT_EARLIEST:%Y-%m-%d} and tomorrow "
+            f"({latest:%Y-%m-%d}), got {utc:%Y-%m-%dT%H:%M:%SZ}"
+        )
+    return utc
+
+
+ConsentTime = Annotated[
+    AwareDatetime,
+    AfterValidator(plausible_consent),
+    Field(description="ISO 8601 with a UTC offset, from 2000-01-01 to tomorrow"),
+]
+"""When informed consent was given (a plausible date: CONSENT_EARLIEST .. now + 1 day)."""
+Age = Annotated[int, Strict(), Field(gt=0, lt=150, description="years (an integer, never a bool)")]
 
 Reason = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
 Notes = Annotated[str, StringConstraints(max_length=10_000)]
@@ -62,21 +101,21 @@ class Message(BaseModel):
 
 class ParticipantCreate(_Body):
     code: ParticipantCode
-    age: Annotated[int, Field(gt=0, lt=150)] | None = None
+    age: Age | None = None
     sex: Sex | None = None
     handedness: Handedness | None = None
     notes: Notes | None = None
-    consented_at: AwareDatetime | None = None
+    consented_at: ConsentTime | None = None
     """When informed consent was given; a session cannot start before it is set."""
 
 
 class ParticipantUpdate(_Body):
     code: ParticipantCode | None = None
-    age: Annotated[int, Field(gt=0, lt=150)] | None = None
+    age: Age | None = None
     sex: Sex | None = None
     handedness: Handedness | None = None
     notes: Notes | None = None
-    consented_at: AwareDatetime | None = None
+    consented_at: ConsentTime | None = None
 
 
 class ParticipantPublic(_Public):
@@ -318,10 +357,13 @@ class TrialDetail(TrialPublic):
 
 class TrialArm(_Body):
     source: Literal["oracle", "rules", "model"] | None = None
-    """Subtask source; default: `model` with the registry's active model (or the given model
-    file), else `oracle` (the sim's ground truth)."""
-    model: str | None = None
-    """A classifier model file for the controller to load, instead of the active model."""
+    """Subtask source; default: `model` with the registered model named (or the registry's
+    active model), else `oracle` (the sim's ground truth)."""
+    model_id: Id | None = None
+    """A registered classifier model (`/api/models`) to run instead of the active one."""
+    model: Annotated[str, StringConstraints(max_length=300)] | None = None
+    """Older clients: a registered model's id, SHA-256, `<sha256>.phm` or name (never a path
+    the server would read: refused)."""
     surface_x_m: SurfaceX | None = None
     """Calibrated workpiece surface, m; None lets the controller detect it at Contact."""
 
@@ -423,10 +465,10 @@ class EventsPublic(BaseModel):
 
 
 class SessionCreate(_Body):
-    participant_id: int | None = None
+    participant_id: Id | None = None
     participant_code: ParticipantCode | None = None
     """Either the participant's id or code."""
-    protocol_id: int
+    protocol_id: Id
     notes: Notes | None = None
     simulated: bool | None = None
     """Simulated participant; default: whether the station's robot is the simulation."""

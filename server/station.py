@@ -144,6 +144,7 @@ class Station:
             feed=self.feed,
             session_service=self.session_service,
             data_dir=self.data_dir,
+            limits=settings.safety,
         )
         self.commands = ControllerCommands(
             self.sessions,

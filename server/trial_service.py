@@ -19,7 +19,9 @@ from pathlib import Path
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from controller.conditions import parse_condition
 from controller.errors import InputError
+from controller.safety import SafetyLimits
 from server.arming import arm_order
 from server.console_feed import ConsoleFeed
 from server.errors import Conflict
@@ -49,6 +51,7 @@ class TrialService:
 
     lock: the station's one lock over session and trial changes (the session service's).
     data_dir: where registered models are written for the controller to load.
+    limits: the station's safety settings (their physical bounds on what is armed).
     """
 
     def __init__(
@@ -63,6 +66,7 @@ class TrialService:
         feed: ConsoleFeed,
         session_service: SessionService,
         data_dir: Path,
+        limits: SafetyLimits | None = None,
         wait_finish_s: float = WAIT_FINISH_S,
     ) -> None:
         self.sessions = sessions
@@ -74,6 +78,8 @@ class TrialService:
         self.feed = feed
         self.session_service = session_service
         self.data_dir = Path(data_dir)
+        self.limits = limits or SafetyLimits()
+        """The station's physical bounds: a stored condition outside them is not armed."""
         self.wait_finish_s = wait_finish_s
         self.software_version_id: int | None = None
         self._finished: dict[int, threading.Event] = {}
@@ -91,6 +97,9 @@ class TrialService:
                 session = trial.session
                 self._check_armable(s, trial, session)
                 order = arm_order(s, trial, body, self.data_dir)
+                self.limits.check_condition(
+                    parse_condition(order.condition), order.target_depth_m, where="condition"
+                )
                 self.link.check_available()
                 trial.status = TrialStatus.ARMED
                 trial.started_at = datetime.now(UTC)

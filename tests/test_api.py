@@ -457,9 +457,10 @@ def test_arm_refusals(app_client: Any, engine: Any) -> None:
     bad_source = app_client.post(f"/api/trials/{first}/arm", json={"source": "telepathy"})
     assert bad_source.status_code == 422 and bad_source.json()["detail"].startswith("source:")
     no_model = app_client.post(f"/api/trials/{first}/arm", json={"source": "model"})
-    assert no_model.status_code == 422 and "needs a model file" in no_model.json()["detail"]
-    missing = app_client.post(f"/api/trials/{first}/arm", json={"model": "/no/such/model.npz"})
-    assert missing.status_code == 422 and "no model file" in missing.json()["detail"]
+    assert no_model.status_code == 422 and "needs a registered model" in no_model.json()["detail"]
+    for path in ("/no/such/model.npz", "/etc/shadow"):  # no file-existence oracle either
+        missing = app_client.post(f"/api/trials/{first}/arm", json={"model": path})
+        assert missing.status_code == 422 and "not a registered model" in missing.json()["detail"]
     set_trial_status(engine, first, TrialStatus.RUNNING)  # as if the controller ran it
     busy = app_client.post(f"/api/trials/{second}/arm")
     assert busy.status_code == 409

@@ -70,19 +70,26 @@ def test_the_active_model_is_typed_and_written_for_the_controller(
     assert oracle.model is None and "model" not in oracle.fields()
 
 
-def test_a_model_file_by_path(dbsession: Session, tmp_path: Path) -> None:
-    path = tmp_path / "m.phm"
-    path.write_bytes(model_bytes(8))
-    order = arm_order(
-        dbsession, trial(library()["C1"].to_dict(), "C1"), TrialArm(model=str(path)), tmp_path
+def test_arm_names_a_registered_model_never_a_server_path(
+    dbsession: Session, tmp_path: Path
+) -> None:
+    row = register_model(dbsession, model_bytes(8), name="net8")
+    dbsession.flush()
+    c1 = trial(library()["C1"].to_dict(), "C1")
+    by_id = arm_order(dbsession, c1, TrialArm(model_id=row.id), tmp_path)
+    assert by_id.model is not None and (by_id.model.model_id, by_id.model.sha256) == (
+        row.id,
+        hashlib.sha256(model_bytes(8)).hexdigest(),
     )
-    assert order.model == ModelChoice(
-        path=path.resolve(), sha256=hashlib.sha256(model_bytes(8)).hexdigest(), model_id=None
-    )
-    with pytest.raises(InputError, match="^model: a model file needs source 'model'"):
-        arm_order(
-            dbsession,
-            trial(library()["C1"].to_dict(), "C1"),
-            TrialArm(model=str(path), source="rules"),
-            tmp_path,
-        )
+    recorded = by_id.fields()["model"]  # what an older client replays from an arm event
+    for ref in (str(row.id), row.sha256, recorded, "net8"):
+        assert arm_order(dbsession, c1, TrialArm(model=ref), tmp_path).model == by_id.model
+    outside = tmp_path / "m.phm"
+    outside.write_bytes(model_bytes(9))  # a real model file, but not registered
+    for path in (str(outside), "/etc/shadow", "/no/such/file"):
+        with pytest.raises(InputError, match="^model: .* is not a registered model"):
+            arm_order(dbsession, c1, TrialArm(model=path), tmp_path)
+    with pytest.raises(InputError, match="^model_id: no registered model with id 999"):
+        arm_order(dbsession, c1, TrialArm(model_id=999), tmp_path)
+    with pytest.raises(InputError, match="^model_id: a model needs source 'model'"):
+        arm_order(dbsession, c1, TrialArm(model_id=row.id, source="rules"), tmp_path)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from controller.conditions import Condition, library, parse_condition
+from server.deps import StationDep
 from server.errors import NotFound
 from server.schemas import ConditionSnapshot, ConditionSpec, ConditionsPublic
 
@@ -35,5 +36,7 @@ def read_condition(name: str) -> ConditionSnapshot:
 
 
 @router.post("/validate", response_model=ConditionSnapshot)
-def validate_condition(condition: ConditionSpec) -> ConditionSnapshot:
-    return snapshot(parse_condition(condition.fields()))
+def validate_condition(condition: ConditionSpec, station: StationDep) -> ConditionSnapshot:
+    parsed = parse_condition(condition.fields())
+    station.settings.safety.check_condition(parsed)  # what a protocol would accept
+    return snapshot(parsed)

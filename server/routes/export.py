@@ -36,6 +36,7 @@ from starlette.background import BackgroundTask
 
 from controller.errors import InputError
 from server.export import ExportFormat, stream_export
+from server.schemas import Id
 
 router = APIRouter()
 
@@ -105,7 +106,7 @@ def export_data(
     _operator: OperatorDep,
     db: SessionDep,
     fmt: Annotated[ExportFormat, Query(alias="format")],
-    session_ids: Annotated[list[int] | None, Query(alias="session")] = None,
+    session_ids: Annotated[list[Id] | None, Query(alias="session")] = None,
 ) -> StreamingResponse:
     # A sync endpoint: FastAPI runs it in a worker thread, so building does not block the loop.
     try:

@@ -29,7 +29,7 @@ from server.errors import Conflict, NotFound
 from server.models import Label, LabelSource, Subtask, Trial, best_labels
 from server.onsets import onset_s, recorded, seq_at
 from server.samples import load_samples
-from server.schemas import AutoLabels, LabelCreate, LabelPublic, TrialLabels
+from server.schemas import AutoLabels, Id, LabelCreate, LabelPublic, TrialLabels
 from server.views import find_trial
 
 router = APIRouter(prefix="/trials", tags=["labels"])
@@ -62,12 +62,12 @@ def _trial_labels(db: SessionDep, trial: Trial, records: np.ndarray | None = Non
 
 
 @router.get("/{trial_id}/labels", response_model=TrialLabels)
-def list_labels(trial_id: int, db: SessionDep) -> TrialLabels:
+def list_labels(trial_id: Id, db: SessionDep) -> TrialLabels:
     return _trial_labels(db, find_trial(db, trial_id))
 
 
 @router.post("/{trial_id}/labels", response_model=TrialLabels, status_code=201)
-def create_label(trial_id: int, body: LabelCreate, db: SessionDep) -> TrialLabels:
+def create_label(trial_id: Id, body: LabelCreate, db: SessionDep) -> TrialLabels:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)
     t_first, t_last = float(records["t_s"][0]), float(records["t_s"][-1])
@@ -109,7 +109,7 @@ def create_label(trial_id: int, body: LabelCreate, db: SessionDep) -> TrialLabel
 
 
 @router.delete("/{trial_id}/labels/{label_id}", response_model=TrialLabels)
-def delete_label(trial_id: int, label_id: int, db: SessionDep) -> TrialLabels:
+def delete_label(trial_id: Id, label_id: Id, db: SessionDep) -> TrialLabels:
     trial = find_trial(db, trial_id)
     label = db.get(Label, label_id)
     if label is None or label.trial_id != trial_id:
@@ -125,7 +125,7 @@ def delete_label(trial_id: int, label_id: int, db: SessionDep) -> TrialLabels:
 
 
 @router.post("/{trial_id}/labels/auto", response_model=AutoLabels)
-def suggest_labels(trial_id: int, db: SessionDep) -> AutoLabels:
+def suggest_labels(trial_id: Id, db: SessionDep) -> AutoLabels:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)
     suggested = suggest_onsets(records)

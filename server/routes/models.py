@@ -24,7 +24,7 @@ from server import crud
 from server.deps import SessionDep
 from server.errors import TooLarge
 from server.registry import describe
-from server.schemas import ActiveModel, ModelPublic, ModelsPublic
+from server.schemas import ActiveModel, Id, ModelPublic, ModelsPublic
 
 router = APIRouter(prefix="/models", tags=["models"])
 
@@ -61,12 +61,12 @@ def deactivate_models(db: SessionDep) -> ActiveModel:
 
 
 @router.get("/{model_id}", response_model=ModelPublic)
-def read_model(model_id: int, db: SessionDep) -> ModelPublic:
+def read_model(model_id: Id, db: SessionDep) -> ModelPublic:
     return ModelPublic.model_validate(describe(crud.get_model(db, model_id)))
 
 
 @router.get("/{model_id}/file")
-def model_file(model_id: int, db: SessionDep) -> Response:
+def model_file(model_id: Id, db: SessionDep) -> Response:
     model = crud.get_model(db, model_id)
     return Response(
         model.data,
@@ -76,11 +76,11 @@ def model_file(model_id: int, db: SessionDep) -> Response:
 
 
 @router.post("/{model_id}/activate", response_model=ModelPublic)
-def activate_one(model_id: int, db: SessionDep) -> ModelPublic:
+def activate_one(model_id: Id, db: SessionDep) -> ModelPublic:
     return ModelPublic.model_validate(describe(crud.activate_model(db, model_id)))
 
 
 @router.delete("/{model_id}", status_code=204)
-def delete_model(model_id: int, db: SessionDep) -> Response:
+def delete_model(model_id: Id, db: SessionDep) -> Response:
     crud.delete_model(db, model_id)
     return Response(status_code=204)

@@ -16,6 +16,8 @@ from fastapi import APIRouter, Query, Response
 from server import crud
 from server.deps import SessionDep
 from server.schemas import (
+    INT64_MAX,
+    Id,
     ParticipantCreate,
     ParticipantPublic,
     ParticipantsPublic,
@@ -28,7 +30,7 @@ router = APIRouter(prefix="/participants", tags=["participants"])
 @router.get("", response_model=ParticipantsPublic)
 def list_participants(
     db: SessionDep,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     code: Annotated[str | None, Query(max_length=32, description="code prefix")] = None,
 ) -> ParticipantsPublic:
@@ -42,18 +44,18 @@ def create_participant(body: ParticipantCreate, db: SessionDep) -> ParticipantPu
 
 
 @router.get("/{participant_id}", response_model=ParticipantPublic)
-def read_participant(participant_id: int, db: SessionDep) -> ParticipantPublic:
+def read_participant(participant_id: Id, db: SessionDep) -> ParticipantPublic:
     return ParticipantPublic.model_validate(crud.get_participant(db, participant_id))
 
 
 @router.patch("/{participant_id}", response_model=ParticipantPublic)
 def update_participant(
-    participant_id: int, body: ParticipantUpdate, db: SessionDep
+    participant_id: Id, body: ParticipantUpdate, db: SessionDep
 ) -> ParticipantPublic:
     return ParticipantPublic.model_validate(crud.update_participant(db, participant_id, body))
 
 
 @router.delete("/{participant_id}", status_code=204)
-def delete_participant(participant_id: int, db: SessionDep) -> Response:
+def delete_participant(participant_id: Id, db: SessionDep) -> Response:
     crud.delete_participant(db, participant_id)
     return Response(status_code=204)

@@ -22,12 +22,15 @@ from sqlalchemy import func, select
 
 from controller.conditions import library, parse_condition
 from controller.errors import InputError
-from server.deps import SessionDep
+from controller.safety import SafetyLimits
+from server.deps import SessionDep, StationDep
 from server.errors import Conflict, NotFound
 from server.models import PROTOCOL_DESIGN_FIELDS, Protocol, StudySession, completed_participants
 from server.orders import make_order
 from server.schemas import (
+    INT64_MAX,
     ConditionSpec,
+    Id,
     OrderPreview,
     ProtocolCreate,
     ProtocolPublic,
@@ -38,9 +41,13 @@ from server.schemas import (
 router = APIRouter(prefix="/protocols", tags=["protocols"])
 
 
-def condition_snapshots(items: Sequence[str | ConditionSpec]) -> list[dict[str, Any]]:
-    """Full snapshots of library names and inline conditions; InputError naming the item."""
+def condition_snapshots(
+    items: Sequence[str | ConditionSpec], limits: SafetyLimits | None = None
+) -> list[dict[str, Any]]:
+    """Full snapshots of library names and inline conditions, each within the station's
+    physical bounds (`limits`, its safety settings); InputError naming the item."""
     known = library()
+    limits = limits or SafetyLimits()
     out: list[dict[str, Any]] = []
     for i, item in enumerate(items):
         if isinstance(item, str):
@@ -50,20 +57,32 @@ def condition_snapshots(items: Sequence[str | ConditionSpec]) -> list[dict[str, 
                     f"conditions[{i}]: unknown condition {name!r} "
                     f"(library: {', '.join(sorted(known))})"
                 )
-            out.append(known[name].to_dict())
+            condition = known[name]
         else:
             try:
-                out.append(parse_condition(item.fields(), where=f"conditions[{i}]").to_dict())
+                condition = parse_condition(item.fields(), where=f"conditions[{i}]")
             except InputError as exc:
                 text = str(exc)
                 raise InputError(
                     text if text.startswith("conditions[") else f"conditions[{i}]: {text}"
                 ) from None
+        limits.check_condition(condition, where=f"conditions[{i}]")
+        out.append(condition.to_dict())
     names = [c["name"] for c in out]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise InputError(f"conditions: duplicate condition name(s) {', '.join(duplicates)}")
     return out
+
+
+def check_depth(target_depth_m: float, limits: SafetyLimits) -> None:
+    """InputError unless the target depth lies within the station's bounds."""
+    low, high = limits.depth_min_m, limits.depth_max_m
+    if not low <= target_depth_m <= high:
+        raise InputError(
+            f"target_depth_m: {target_depth_m:g} m is outside the station's bounds "
+            f"{low:g} .. {high:g} m (safety settings)"
+        )
 
 
 def protocol_public(protocol: Protocol) -> ProtocolPublic:
@@ -75,7 +94,7 @@ def protocol_public(protocol: Protocol) -> ProtocolPublic:
     )
 
 
-def _get(db: SessionDep, protocol_id: int) -> Protocol:
+def _get(db: SessionDep, protocol_id: Id) -> Protocol:
     protocol = db.get(Protocol, protocol_id)
     if protocol is None:
         raise NotFound(f"no protocol with id {protocol_id}")
@@ -93,7 +112,7 @@ def _name_free(db: SessionDep, name: str, other_than: int | None = None) -> None
 @router.get("", response_model=ProtocolsPublic)
 def list_protocols(
     db: SessionDep,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> ProtocolsPublic:
     count = db.scalar(select(func.count()).select_from(Protocol)) or 0
@@ -102,8 +121,10 @@ def list_protocols(
 
 
 @router.post("", response_model=ProtocolPublic, status_code=201)
-def create_protocol(body: ProtocolCreate, db: SessionDep) -> ProtocolPublic:
-    conditions = condition_snapshots(body.conditions)
+def create_protocol(body: ProtocolCreate, db: SessionDep, station: StationDep) -> ProtocolPublic:
+    limits = station.settings.safety
+    conditions = condition_snapshots(body.conditions, limits)
+    check_depth(body.target_depth_m, limits)
     _name_free(db, body.name)
     protocol = Protocol(
         name=body.name,
@@ -120,13 +141,16 @@ def create_protocol(body: ProtocolCreate, db: SessionDep) -> ProtocolPublic:
 
 
 @router.get("/{protocol_id}", response_model=ProtocolPublic)
-def read_protocol(protocol_id: int, db: SessionDep) -> ProtocolPublic:
+def read_protocol(protocol_id: Id, db: SessionDep) -> ProtocolPublic:
     return protocol_public(_get(db, protocol_id))
 
 
 @router.patch("/{protocol_id}", response_model=ProtocolPublic)
-def update_protocol(protocol_id: int, body: ProtocolUpdate, db: SessionDep) -> ProtocolPublic:
+def update_protocol(
+    protocol_id: Id, body: ProtocolUpdate, db: SessionDep, station: StationDep
+) -> ProtocolPublic:
     protocol = _get(db, protocol_id)
+    limits = station.settings.safety
     changes = {k: v for k, v in body.model_dump(exclude_unset=True).items() if v is not None}
     design = [f for f in PROTOCOL_DESIGN_FIELDS if f in changes]
     if protocol.locked and design:
@@ -135,7 +159,9 @@ def update_protocol(protocol_id: int, body: ProtocolUpdate, db: SessionDep) -> P
             f"{', '.join(design)}; create a new protocol instead"
         )
     if body.conditions is not None:
-        changes["conditions"] = condition_snapshots(body.conditions)
+        changes["conditions"] = condition_snapshots(body.conditions, limits)
+    if body.target_depth_m is not None:
+        check_depth(body.target_depth_m, limits)
     if "name" in changes and changes["name"] != protocol.name:
         _name_free(db, changes["name"], other_than=protocol_id)
     for key, value in changes.items():
@@ -145,7 +171,7 @@ def update_protocol(protocol_id: int, body: ProtocolUpdate, db: SessionDep) -> P
 
 
 @router.delete("/{protocol_id}", status_code=204)
-def delete_protocol(protocol_id: int, db: SessionDep) -> Response:
+def delete_protocol(protocol_id: Id, db: SessionDep) -> Response:
     protocol = _get(db, protocol_id)
     n = db.scalar(select(func.count()).where(StudySession.protocol_id == protocol_id))
     if n or protocol.locked:
@@ -157,7 +183,7 @@ def delete_protocol(protocol_id: int, db: SessionDep) -> Response:
 
 @router.get("/{protocol_id}/preview", response_model=OrderPreview)
 def preview_order(
-    protocol_id: int,
+    protocol_id: Id,
     db: SessionDep,
     participant_code: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
     simulated: bool = False,

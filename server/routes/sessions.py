@@ -24,8 +24,10 @@ from server.deps import SessionDep, SessionServiceDep
 from server.errors import NotFound
 from server.models import Event, SessionStatus, StudySession
 from server.schemas import (
+    INT64_MAX,
     EventPublic,
     EventsPublic,
+    Id,
     SessionAbort,
     SessionCreate,
     SessionDetail,
@@ -42,9 +44,9 @@ router = APIRouter(prefix="/sessions", tags=["sessions"])
 def list_sessions(
     db: SessionDep,
     status: SessionStatus | None = None,
-    participant_id: int | None = None,
-    protocol_id: int | None = None,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    participant_id: Id | None = None,
+    protocol_id: Id | None = None,
+    offset: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> SessionsPublic:
     query = session_query()
@@ -73,13 +75,13 @@ def active_session(service: SessionServiceDep) -> SessionDetail:
 
 
 @router.get("/{session_id}", response_model=SessionDetail)
-def read_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+def read_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return service.get(session_id)
 
 
 @router.patch("/{session_id}", response_model=SessionDetail)
 def update_session(
-    session_id: int, body: SessionUpdate, db: SessionDep, service: SessionServiceDep
+    session_id: Id, body: SessionUpdate, db: SessionDep, service: SessionServiceDep
 ) -> SessionDetail:
     session = db.get(StudySession, session_id)
     if session is None:
@@ -91,35 +93,35 @@ def update_session(
 
 
 @router.post("/{session_id}/start", response_model=SessionDetail)
-async def start_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+async def start_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return await run_in_threadpool(service.start, session_id)
 
 
 @router.post("/{session_id}/pause", response_model=SessionDetail)
-async def pause_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+async def pause_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return await run_in_threadpool(service.pause, session_id)
 
 
 @router.post("/{session_id}/resume", response_model=SessionDetail)
-async def resume_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+async def resume_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return await run_in_threadpool(service.resume, session_id)
 
 
 @router.post("/{session_id}/complete", response_model=SessionDetail)
-async def complete_session(session_id: int, service: SessionServiceDep) -> SessionDetail:
+async def complete_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return await run_in_threadpool(service.complete, session_id)
 
 
 @router.post("/{session_id}/abort", response_model=SessionDetail)
 async def abort_session(
-    session_id: int, service: SessionServiceDep, body: SessionAbort | None = None
+    session_id: Id, service: SessionServiceDep, body: SessionAbort | None = None
 ) -> SessionDetail:
     reason = (body or SessionAbort()).reason
     return await run_in_threadpool(service.abort, session_id, reason)
 
 
 @router.get("/{session_id}/trials", response_model=TrialsPublic)
-def session_trials(session_id: int, db: SessionDep) -> TrialsPublic:
+def session_trials(session_id: Id, db: SessionDep) -> TrialsPublic:
     session = db.scalar(session_query().where(StudySession.id == session_id))
     if session is None:
         raise NotFound(f"no session with id {session_id}")
@@ -130,7 +132,7 @@ def session_trials(session_id: int, db: SessionDep) -> TrialsPublic:
 
 @router.get("/{session_id}/events", response_model=EventsPublic)
 def session_events(
-    session_id: int,
+    session_id: Id,
     db: SessionDep,
     limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
 ) -> EventsPublic:

@@ -39,9 +39,11 @@ from server.models import Event, SampleChunk, Subtask, Trial, TrialStatus, best_
 from server.onsets import onset_index, onset_s, recorded
 from server.samples import load_samples, sample_gaps
 from server.schemas import (
+    INT64_MAX,
     EventPublic,
     EventsPublic,
     GapPublic,
+    Id,
     LabelPublic,
     SamplesPublic,
     TrialAbort,
@@ -64,9 +66,9 @@ DEFAULT_FIELDS = "seq,t_s,x_m,v_mps,f_int_n,f_h_n,b_nspm,alpha,depth_m,label,tru
 @router.get("", response_model=TrialsPublic)
 def list_trials(
     db: SessionDep,
-    session_id: int | None = None,
+    session_id: Id | None = None,
     status: TrialStatus | None = None,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
     limit: Annotated[int, Query(ge=1, le=5000)] = 500,
 ) -> TrialsPublic:
     query = select(Trial)
@@ -93,7 +95,7 @@ def list_trials(
 
 
 @router.get("/{trial_id}", response_model=TrialDetail)
-def read_trial(trial_id: int, db: SessionDep) -> TrialDetail:
+def read_trial(trial_id: Id, db: SessionDep) -> TrialDetail:
     trial = find_trial(db, trial_id)
     first, last = db.execute(
         select(func.min(SampleChunk.first_seq), func.max(SampleChunk.last_seq)).where(
@@ -112,42 +114,42 @@ def read_trial(trial_id: int, db: SessionDep) -> TrialDetail:
 
 
 @router.patch("/{trial_id}", response_model=TrialPublic)
-def update_trial(trial_id: int, body: TrialUpdate, service: TrialServiceDep) -> TrialPublic:
+def update_trial(trial_id: Id, body: TrialUpdate, service: TrialServiceDep) -> TrialPublic:
     return service.update(trial_id, body)
 
 
 @router.post("/{trial_id}/arm", response_model=TrialPublic)
-def arm_trial(trial_id: int, service: TrialServiceDep, body: TrialArm | None = None) -> TrialPublic:
+def arm_trial(trial_id: Id, service: TrialServiceDep, body: TrialArm | None = None) -> TrialPublic:
     return service.arm(trial_id, body or TrialArm())
 
 
 @router.post("/{trial_id}/abort", response_model=TrialPublic)
 def abort_trial(
-    trial_id: int, service: TrialServiceDep, body: TrialAbort | None = None
+    trial_id: Id, service: TrialServiceDep, body: TrialAbort | None = None
 ) -> TrialPublic:
     return service.abort(trial_id, (body or TrialAbort()).reason)
 
 
 @router.post("/{trial_id}/end", response_model=TrialPublic)
-def end_trial(trial_id: int, service: TrialServiceDep) -> TrialPublic:
+def end_trial(trial_id: Id, service: TrialServiceDep) -> TrialPublic:
     return service.end(trial_id)
 
 
 @router.post("/{trial_id}/redo", response_model=TrialPublic, status_code=201)
 def redo_trial(
-    trial_id: int, service: TrialServiceDep, body: TrialRedo | None = None
+    trial_id: Id, service: TrialServiceDep, body: TrialRedo | None = None
 ) -> TrialPublic:
     return service.redo(trial_id, body or TrialRedo())
 
 
 @router.post("/{trial_id}/invalidate", response_model=TrialPublic)
-def invalidate_trial(trial_id: int, body: TrialInvalidate, service: TrialServiceDep) -> TrialPublic:
+def invalidate_trial(trial_id: Id, body: TrialInvalidate, service: TrialServiceDep) -> TrialPublic:
     return service.invalidate(trial_id, body.reason)
 
 
 @router.get("/{trial_id}/events", response_model=EventsPublic)
 def trial_events(
-    trial_id: int,
+    trial_id: Id,
     db: SessionDep,
     limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
 ) -> EventsPublic:
@@ -160,7 +162,7 @@ def trial_events(
 
 @router.get("/{trial_id}/samples", response_model=SamplesPublic)
 def trial_samples(
-    trial_id: int,
+    trial_id: Id,
     db: SessionDep,
     fields: Annotated[str, Query(description="comma-separated record fields")] = DEFAULT_FIELDS,
     max_points: Annotated[int, Query(ge=2, le=100_000)] = 2000,
@@ -189,7 +191,7 @@ def trial_samples(
 
 
 @router.get("/{trial_id}/metrics", response_model=TrialMetricsPublic)
-def read_metrics(trial_id: int, db: SessionDep) -> TrialMetricsPublic:
+def read_metrics(trial_id: Id, db: SessionDep) -> TrialMetricsPublic:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)
     best = best_labels(db, [trial_id])[trial_id]
