@@ -73,7 +73,7 @@ class Controller:
         self.cfg = cfg
         self._log = log
         self.data_dir = Path(cfg.data_dir)
-        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         self.rate_hz = cfg.rate_hz
         self.robot = make_robot(cfg)
         self.sensors = make_sensors(cfg)

@@ -94,7 +94,9 @@ class TrialWriter:
 
     def __init__(self, path: str | Path, metadata: dict[str, Any], rate_hz: float) -> None:
         self.path = Path(path)
-        self._f: IO[bytes] | None = open(self.path, "xb")  # kept open
+        # kept open; participant data: the owner's only, whatever the umask
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        self._f: IO[bytes] | None = os.fdopen(fd, "wb")
         self._f.write(_header_bytes(metadata, rate_hz))
         self.records = 0
         self.flush()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -47,6 +48,10 @@ def _module(verb: str) -> ModuleType:
     return importlib.import_module("phrilab.commands." + name)
 
 
+PRIVATE_UMASK = 0o077
+"""Every file phrilab creates is 0600 and every folder 0700 (participant data)."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args_in = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(
@@ -61,6 +66,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verb == chosen:
             _module(verb).configure(p)
     args = parser.parse_args(args_in)
+    os.umask(PRIVATE_UMASK)  # the database, trial logs, keys and exports: the owner's only
     if args.verb is None:
         parser.print_help()
         return 2

@@ -27,7 +27,7 @@ from fastapi.staticfiles import StaticFiles
 
 from controller import __version__
 from server.deps import require_operator
-from server.errors import add_error_handlers
+from server.errors import ERROR_RESPONSES, add_error_handlers
 from server.middleware import BodyLimit
 from server.routes import (
     conditions,
@@ -86,7 +86,9 @@ def create_app(settings: Settings, options: ServerOptions | None = None) -> Fast
     operator = [Depends(require_operator)]
     app.include_router(controller_routes.public_router, prefix="/api")
     for module in API_ROUTERS:
-        app.include_router(module.router, prefix="/api", dependencies=operator)
+        app.include_router(
+            module.router, prefix="/api", dependencies=operator, responses=ERROR_RESPONSES
+        )
     app.include_router(ws.router)
     app.include_router(pages.router)
     app.mount("/ui", StaticFiles(directory=app.state.ui_dir, check_dir=False), name="ui")

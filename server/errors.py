@@ -33,8 +33,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import DataError, IntegrityError, OperationalError, StatementError
 from starlette.exceptions import HTTPException
+from starlette.routing import Match
 
 from controller.errors import InputError, PhrilabError
+from server.schemas import Message
 from server.supervisor import ControllerRefused, ControllerUnavailable
 
 log = logging.getLogger("phrilab.server")
@@ -61,6 +63,22 @@ NOT_WRITABLE = frozenset({errno.EROFS, errno.EACCES, errno.EPERM})
 """OS errors of a data directory that cannot be written: 503."""
 BODY_UNPARSED = "There was an error parsing the body"
 """FastAPI's 400 for a JSON body it could not decode (not UTF-8, nested too deep)."""
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    status: {"model": Message, "description": what}
+    for status, what in (
+        (400, "another refusal"),
+        (401, "no or a wrong operator token"),
+        (404, "an unknown id"),
+        (409, "the action does not fit the station's state now"),
+        (413, "the request body is over its limit"),
+        (422, "bad input: `detail` names the field, `errors` lists each"),
+        (503, "the controller or the database is unavailable"),
+        (507, "the station's disk is full"),
+    )
+}
+"""Every error an operator route can answer, with its body, for the OpenAPI (server.app)."""
 
 
 def add_error_handlers(app: FastAPI) -> None:
@@ -145,9 +163,24 @@ async def _http_error(request: Request, exc: Exception) -> Response:
         )
         return JSONResponse({"detail": f"malformed JSON in the request body: {why}"}, 422)
     headers = getattr(exc, "headers", None)
+    if exc.status_code == 405:  # the methods of every route on this path, not the first's
+        headers = {**(headers or {}), "Allow": ", ".join(allowed_methods(request))}
     if exc.status_code in (204, 304):
         return Response(status_code=exc.status_code, headers=headers)
     return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """The methods some route of the app answers on the request's path."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches({**request.scope, "method": "GET"})
+        if match == Match.NONE:
+            match, _ = route.matches({**request.scope, "method": "POST"})
+        route_methods = getattr(route, "methods", None)
+        if match != Match.NONE and route_methods:
+            methods |= set(route_methods)
+    return sorted(methods)
 
 
 async def _out_of_range(request: Request, exc: Exception) -> Response:

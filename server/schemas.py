@@ -19,6 +19,7 @@ from pydantic import (
     AfterValidator,
     AwareDatetime,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Discriminator,
     Field,
@@ -73,7 +74,17 @@ ConsentTime = Annotated[
     Field(description="ISO 8601 with a UTC offset, from 2000-01-01 to tomorrow"),
 ]
 """When informed consent was given (a plausible date: CONSENT_EARLIEST .. now + 1 day)."""
-Age = Annotated[int, Strict(), Field(gt=0, lt=150, description="years (an integer, never a bool)")]
+
+
+def _not_bool(value: Any) -> Any:
+    if isinstance(value, bool):
+        raise ValueError("must be an integer number of years, not a boolean")
+    return value
+
+
+Age = Annotated[
+    int, BeforeValidator(_not_bool), Field(gt=0, lt=150, description="years (never a boolean)")
+]
 
 Reason = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
 Notes = Annotated[str, StringConstraints(max_length=10_000)]
@@ -173,8 +184,9 @@ class ConditionSpec(_Body):
     """Default `linear`."""
 
     def fields(self) -> dict[str, Any]:
-        """The fields as given (what controller.conditions.parse_condition reads)."""
-        return self.model_dump(exclude_unset=True)
+        """The fields as given (what controller.conditions.parse_condition reads); a null is
+        a field left out (its default)."""
+        return self.model_dump(exclude_unset=True, exclude_none=True)
 
 
 def _condition_kind(value: Any) -> str:

@@ -6,6 +6,9 @@ serve(get_settings(), ServerOptions(), announce=print)
 
 from __future__ import annotations
 
+import logging
+import os
+import re
 import secrets
 import signal
 import socket
@@ -13,6 +16,7 @@ import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import uvicorn
@@ -59,6 +63,43 @@ def port_free(host: str, port: int) -> bool:
     return True
 
 
+TOKEN_IN_URL = re.compile(r"(token=)[^&\s\"']+")
+
+
+class RedactToken(logging.Filter):
+    """Takes the operator token out of a log record (uvicorn logs `/ws/operator?token=...`)."""
+
+    def __init__(self, token: str) -> None:
+        super().__init__()
+        self.token = token
+
+    def redact(self, text: str) -> str:
+        return TOKEN_IN_URL.sub(r"\1[redacted]", text.replace(self.token, "[redacted]"))
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        clean = self.redact(message)
+        if clean != message:
+            record.msg, record.args = clean, None
+        return True
+
+
+def private_files(settings: Settings) -> None:
+    """The data directory 0700 and an SQLite database's files 0600, whatever made them."""
+    data_dir = Path(settings.data_dir)
+    data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(data_dir, 0o700)
+    url = normalise_url(settings.database_url)
+    if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:"):
+        database = Path(url.database)
+        if not database.exists():  # made 0600 now, so never readable by others meanwhile
+            database.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            os.close(os.open(database, os.O_WRONLY | os.O_CREAT, 0o600))
+        for path in (database, Path(f"{database}-wal"), Path(f"{database}-shm")):
+            if path.exists():
+                os.chmod(path, 0o600)
+
+
 def serve(
     settings: Settings,
     options: ServerOptions | None = None,
@@ -74,6 +115,7 @@ def serve(
             f"port {settings.port} on {settings.host} is in use (another phrilab serve?): "
             "choose another with --port"
         )
+    private_files(settings)
     shown_db = normalise_url(settings.database_url).render_as_string(hide_password=True)
     try:
         revision = upgrade(settings.database_url)
@@ -86,6 +128,9 @@ def serve(
         )
     app = create_app(settings, options)
     station: Station = app.state.station
+    redact = RedactToken(station.operator_token)
+    for name in ("uvicorn", "uvicorn.error", "uvicorn.access", "phrilab"):
+        logging.getLogger(name).addFilter(redact)
     shown = socket.gethostname() if settings.host in ("0.0.0.0", "::") else settings.host
     base = f"http://{f'[{shown}]' if ':' in shown else shown}:{settings.port}"
 

@@ -36,6 +36,10 @@ from controller.channel import ChannelClient, ChannelError, ChannelUnavailable, 
 from controller.config import ControllerConfig, save_config
 from controller.errors import PhrilabError
 
+SECRET_VARIABLES = frozenset({"PHRILAB_OPERATOR_TOKEN", "PHRILAB_DATABASE_URL"})
+"""Variables never handed to the controller: it needs neither the operator token nor the
+database (its configuration comes as DATA/controller.json)."""
+
 log = logging.getLogger("phrilab.server.supervisor")
 
 # Runs in the child before the controller: die with the parent, then become the controller.
@@ -281,7 +285,8 @@ class Supervisor:
                 f"--- {datetime.now(UTC).isoformat()} starting the controller\n".encode()
             )
             self._log_file.flush()
-            env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            env = {k: v for k, v in os.environ.items() if k not in SECRET_VARIABLES}
+            env["PYTHONUNBUFFERED"] = "1"
             self._proc = subprocess.Popen(
                 self.launch.argv(os.getpid()),
                 stdin=subprocess.DEVNULL,

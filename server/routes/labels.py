@@ -3,7 +3,7 @@
     GET    /api/trials/{id}/labels                -> TrialLabels (every label, the best of each
                                                      subtask, the trial's time range)
     POST   /api/trials/{id}/labels     LabelCreate -> 201 TrialLabels (a manual onset)
-    DELETE /api/trials/{id}/labels/{label_id}      -> TrialLabels (manual labels only)
+    DELETE /api/trials/{id}/labels/{label_id:int}      -> TrialLabels (manual labels only)
     POST   /api/trials/{id}/labels/auto           -> AutoLabels (suggested onsets, stored as
                                                      `auto` labels; earlier auto labels replaced)
 
@@ -61,12 +61,12 @@ def _trial_labels(db: SessionDep, trial: Trial, records: np.ndarray | None = Non
 # ---------------------------------------------------------------------------- routes
 
 
-@router.get("/{trial_id}/labels", response_model=TrialLabels)
+@router.get("/{trial_id:int}/labels", response_model=TrialLabels)
 def list_labels(trial_id: Id, db: SessionDep) -> TrialLabels:
     return _trial_labels(db, find_trial(db, trial_id))
 
 
-@router.post("/{trial_id}/labels", response_model=TrialLabels, status_code=201)
+@router.post("/{trial_id:int}/labels", response_model=TrialLabels, status_code=201)
 def create_label(trial_id: Id, body: LabelCreate, db: SessionDep) -> TrialLabels:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)
@@ -108,7 +108,7 @@ def create_label(trial_id: Id, body: LabelCreate, db: SessionDep) -> TrialLabels
     return _trial_labels(db, trial, records)
 
 
-@router.delete("/{trial_id}/labels/{label_id}", response_model=TrialLabels)
+@router.delete("/{trial_id:int}/labels/{label_id:int}", response_model=TrialLabels)
 def delete_label(trial_id: Id, label_id: Id, db: SessionDep) -> TrialLabels:
     trial = find_trial(db, trial_id)
     label = db.get(Label, label_id)
@@ -124,7 +124,7 @@ def delete_label(trial_id: Id, label_id: Id, db: SessionDep) -> TrialLabels:
     return _trial_labels(db, trial)
 
 
-@router.post("/{trial_id}/labels/auto", response_model=AutoLabels)
+@router.post("/{trial_id:int}/labels/auto", response_model=AutoLabels)
 def suggest_labels(trial_id: Id, db: SessionDep) -> AutoLabels:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)

@@ -60,12 +60,12 @@ def deactivate_models(db: SessionDep) -> ActiveModel:
     return ActiveModel(active_id=None)
 
 
-@router.get("/{model_id}", response_model=ModelPublic)
+@router.get("/{model_id:int}", response_model=ModelPublic)
 def read_model(model_id: Id, db: SessionDep) -> ModelPublic:
     return ModelPublic.model_validate(describe(crud.get_model(db, model_id)))
 
 
-@router.get("/{model_id}/file")
+@router.get("/{model_id:int}/file")
 def model_file(model_id: Id, db: SessionDep) -> Response:
     model = crud.get_model(db, model_id)
     return Response(
@@ -75,12 +75,12 @@ def model_file(model_id: Id, db: SessionDep) -> Response:
     )
 
 
-@router.post("/{model_id}/activate", response_model=ModelPublic)
+@router.post("/{model_id:int}/activate", response_model=ModelPublic)
 def activate_one(model_id: Id, db: SessionDep) -> ModelPublic:
     return ModelPublic.model_validate(describe(crud.activate_model(db, model_id)))
 
 
-@router.delete("/{model_id}", status_code=204)
+@router.delete("/{model_id:int}", status_code=204)
 def delete_model(model_id: Id, db: SessionDep) -> Response:
     crud.delete_model(db, model_id)
     return Response(status_code=204)

@@ -43,19 +43,19 @@ def create_participant(body: ParticipantCreate, db: SessionDep) -> ParticipantPu
     return ParticipantPublic.model_validate(crud.create_participant(db, body))
 
 
-@router.get("/{participant_id}", response_model=ParticipantPublic)
+@router.get("/{participant_id:int}", response_model=ParticipantPublic)
 def read_participant(participant_id: Id, db: SessionDep) -> ParticipantPublic:
     return ParticipantPublic.model_validate(crud.get_participant(db, participant_id))
 
 
-@router.patch("/{participant_id}", response_model=ParticipantPublic)
+@router.patch("/{participant_id:int}", response_model=ParticipantPublic)
 def update_participant(
     participant_id: Id, body: ParticipantUpdate, db: SessionDep
 ) -> ParticipantPublic:
     return ParticipantPublic.model_validate(crud.update_participant(db, participant_id, body))
 
 
-@router.delete("/{participant_id}", status_code=204)
+@router.delete("/{participant_id:int}", status_code=204)
 def delete_participant(participant_id: Id, db: SessionDep) -> Response:
     crud.delete_participant(db, participant_id)
     return Response(status_code=204)

@@ -140,12 +140,12 @@ def create_protocol(body: ProtocolCreate, db: SessionDep, station: StationDep) -
     return protocol_public(protocol)
 
 
-@router.get("/{protocol_id}", response_model=ProtocolPublic)
+@router.get("/{protocol_id:int}", response_model=ProtocolPublic)
 def read_protocol(protocol_id: Id, db: SessionDep) -> ProtocolPublic:
     return protocol_public(_get(db, protocol_id))
 
 
-@router.patch("/{protocol_id}", response_model=ProtocolPublic)
+@router.patch("/{protocol_id:int}", response_model=ProtocolPublic)
 def update_protocol(
     protocol_id: Id, body: ProtocolUpdate, db: SessionDep, station: StationDep
 ) -> ProtocolPublic:
@@ -170,7 +170,7 @@ def update_protocol(
     return protocol_public(protocol)
 
 
-@router.delete("/{protocol_id}", status_code=204)
+@router.delete("/{protocol_id:int}", status_code=204)
 def delete_protocol(protocol_id: Id, db: SessionDep) -> Response:
     protocol = _get(db, protocol_id)
     n = db.scalar(select(func.count()).where(StudySession.protocol_id == protocol_id))
@@ -181,7 +181,7 @@ def delete_protocol(protocol_id: Id, db: SessionDep) -> Response:
     return Response(status_code=204)
 
 
-@router.get("/{protocol_id}/preview", response_model=OrderPreview)
+@router.get("/{protocol_id:int}/preview", response_model=OrderPreview)
 def preview_order(
     protocol_id: Id,
     db: SessionDep,

@@ -74,12 +74,12 @@ def active_session(service: SessionServiceDep) -> SessionDetail:
     return service.get(session_id)
 
 
-@router.get("/{session_id}", response_model=SessionDetail)
+@router.get("/{session_id:int}", response_model=SessionDetail)
 def read_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return service.get(session_id)
 
 
-@router.patch("/{session_id}", response_model=SessionDetail)
+@router.patch("/{session_id:int}", response_model=SessionDetail)
 def update_session(
     session_id: Id, body: SessionUpdate, db: SessionDep, service: SessionServiceDep
 ) -> SessionDetail:
@@ -92,27 +92,27 @@ def update_session(
     return service.get(session_id)
 
 
-@router.post("/{session_id}/start", response_model=SessionDetail)
+@router.post("/{session_id:int}/start", response_model=SessionDetail)
 async def start_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return await run_in_threadpool(service.start, session_id)
 
 
-@router.post("/{session_id}/pause", response_model=SessionDetail)
+@router.post("/{session_id:int}/pause", response_model=SessionDetail)
 async def pause_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return await run_in_threadpool(service.pause, session_id)
 
 
-@router.post("/{session_id}/resume", response_model=SessionDetail)
+@router.post("/{session_id:int}/resume", response_model=SessionDetail)
 async def resume_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return await run_in_threadpool(service.resume, session_id)
 
 
-@router.post("/{session_id}/complete", response_model=SessionDetail)
+@router.post("/{session_id:int}/complete", response_model=SessionDetail)
 async def complete_session(session_id: Id, service: SessionServiceDep) -> SessionDetail:
     return await run_in_threadpool(service.complete, session_id)
 
 
-@router.post("/{session_id}/abort", response_model=SessionDetail)
+@router.post("/{session_id:int}/abort", response_model=SessionDetail)
 async def abort_session(
     session_id: Id, service: SessionServiceDep, body: SessionAbort | None = None
 ) -> SessionDetail:
@@ -120,7 +120,7 @@ async def abort_session(
     return await run_in_threadpool(service.abort, session_id, reason)
 
 
-@router.get("/{session_id}/trials", response_model=TrialsPublic)
+@router.get("/{session_id:int}/trials", response_model=TrialsPublic)
 def session_trials(session_id: Id, db: SessionDep) -> TrialsPublic:
     session = db.scalar(session_query().where(StudySession.id == session_id))
     if session is None:
@@ -130,7 +130,7 @@ def session_trials(session_id: Id, db: SessionDep) -> TrialsPublic:
     return TrialsPublic(data=data, count=len(data))
 
 
-@router.get("/{session_id}/events", response_model=EventsPublic)
+@router.get("/{session_id:int}/events", response_model=EventsPublic)
 def session_events(
     session_id: Id,
     db: SessionDep,

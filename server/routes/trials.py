@@ -60,6 +60,9 @@ from server.views import find_trial, is_latest, trial_public
 
 router = APIRouter(prefix="/trials", tags=["trials"])
 
+_FIELD = "(?:" + "|".join(RECORD_DTYPE.names or ()) + ")"
+FIELDS_PATTERN = f"^ *{_FIELD} *(?:, *{_FIELD} *)*$"
+"""A comma-separated list of record fields (the OpenAPI says which)."""
 DEFAULT_FIELDS = "seq,t_s,x_m,v_mps,f_int_n,f_h_n,b_nspm,alpha,depth_m,label,truth,phase"
 
 
@@ -94,7 +97,7 @@ def list_trials(
     return TrialsPublic(data=data, count=count)
 
 
-@router.get("/{trial_id}", response_model=TrialDetail)
+@router.get("/{trial_id:int}", response_model=TrialDetail)
 def read_trial(trial_id: Id, db: SessionDep) -> TrialDetail:
     trial = find_trial(db, trial_id)
     first, last = db.execute(
@@ -113,41 +116,41 @@ def read_trial(trial_id: Id, db: SessionDep) -> TrialDetail:
     )
 
 
-@router.patch("/{trial_id}", response_model=TrialPublic)
+@router.patch("/{trial_id:int}", response_model=TrialPublic)
 def update_trial(trial_id: Id, body: TrialUpdate, service: TrialServiceDep) -> TrialPublic:
     return service.update(trial_id, body)
 
 
-@router.post("/{trial_id}/arm", response_model=TrialPublic)
+@router.post("/{trial_id:int}/arm", response_model=TrialPublic)
 def arm_trial(trial_id: Id, service: TrialServiceDep, body: TrialArm | None = None) -> TrialPublic:
     return service.arm(trial_id, body or TrialArm())
 
 
-@router.post("/{trial_id}/abort", response_model=TrialPublic)
+@router.post("/{trial_id:int}/abort", response_model=TrialPublic)
 def abort_trial(
     trial_id: Id, service: TrialServiceDep, body: TrialAbort | None = None
 ) -> TrialPublic:
     return service.abort(trial_id, (body or TrialAbort()).reason)
 
 
-@router.post("/{trial_id}/end", response_model=TrialPublic)
+@router.post("/{trial_id:int}/end", response_model=TrialPublic)
 def end_trial(trial_id: Id, service: TrialServiceDep) -> TrialPublic:
     return service.end(trial_id)
 
 
-@router.post("/{trial_id}/redo", response_model=TrialPublic, status_code=201)
+@router.post("/{trial_id:int}/redo", response_model=TrialPublic, status_code=201)
 def redo_trial(
     trial_id: Id, service: TrialServiceDep, body: TrialRedo | None = None
 ) -> TrialPublic:
     return service.redo(trial_id, body or TrialRedo())
 
 
-@router.post("/{trial_id}/invalidate", response_model=TrialPublic)
+@router.post("/{trial_id:int}/invalidate", response_model=TrialPublic)
 def invalidate_trial(trial_id: Id, body: TrialInvalidate, service: TrialServiceDep) -> TrialPublic:
     return service.invalidate(trial_id, body.reason)
 
 
-@router.get("/{trial_id}/events", response_model=EventsPublic)
+@router.get("/{trial_id:int}/events", response_model=EventsPublic)
 def trial_events(
     trial_id: Id,
     db: SessionDep,
@@ -160,11 +163,13 @@ def trial_events(
     return EventsPublic(data=[EventPublic.model_validate(e) for e in rows], count=count)
 
 
-@router.get("/{trial_id}/samples", response_model=SamplesPublic)
+@router.get("/{trial_id:int}/samples", response_model=SamplesPublic)
 def trial_samples(
     trial_id: Id,
     db: SessionDep,
-    fields: Annotated[str, Query(description="comma-separated record fields")] = DEFAULT_FIELDS,
+    fields: Annotated[
+        str, Query(description="comma-separated record fields", pattern=FIELDS_PATTERN)
+    ] = DEFAULT_FIELDS,
     max_points: Annotated[int, Query(ge=2, le=100_000)] = 2000,
 ) -> SamplesPublic:
     trial = find_trial(db, trial_id)
@@ -190,7 +195,7 @@ def trial_samples(
     )
 
 
-@router.get("/{trial_id}/metrics", response_model=TrialMetricsPublic)
+@router.get("/{trial_id:int}/metrics", response_model=TrialMetricsPublic)
 def read_metrics(trial_id: Id, db: SessionDep) -> TrialMetricsPublic:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)
