@@ -33,6 +33,7 @@ from server.routes import (
     conditions,
     export,
     labels,
+    live,
     models,
     pages,
     participants,
@@ -90,6 +91,7 @@ def create_app(settings: Settings, options: ServerOptions | None = None) -> Fast
             module.router, prefix="/api", dependencies=operator, responses=ERROR_RESPONSES
         )
     app.include_router(ws.router)
+    app.include_router(live.router)
     app.include_router(pages.router)
     app.mount("/ui", StaticFiles(directory=app.state.ui_dir, check_dir=False), name="ui")
     return app

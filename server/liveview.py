@@ -615,6 +615,11 @@ class LiveView:
         return self._server is not None
 
     @property
+    def port_bound(self) -> int | None:
+        """The port viser listens on once started (None before)."""
+        return self._server.get_port() if self._server is not None else None
+
+    @property
     def url(self) -> str:
         """The address to open: http://HOST:PORT, with the port viser bound once started."""
         port = self._server.get_port() if self._server is not None else self.port

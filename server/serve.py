@@ -154,7 +154,9 @@ def serve(
                 revision=revision,
                 controller=what,
                 station=settings.station,
-                liveview_url=station.liveview.url if station.liveview is not None else None,
+                liveview_url=f"{base}/live/?token={station.operator_token}"
+                if station.liveview is not None
+                else None,
             )
         )
 

@@ -54,6 +54,11 @@ from server.settings import Settings, controller_config
 from server.supervisor import ControllerLaunch, ControllerLink, Supervisor, SupervisorState
 from server.trial_service import TrialService
 
+LIVEVIEW_HOST = "127.0.0.1"
+"""viser's bind address: never reachable from the network without the server's token check."""
+LIVEVIEW_PATH = "/live/"
+"""The live view as browsers open it (server.routes.live, the operator token checked)."""
+
 log = logging.getLogger("phrilab.server")
 
 UI_DIR = Path(__file__).resolve().parent.parent / "ui"
@@ -197,7 +202,8 @@ class Station:
             callback(self)
 
     def _start_liveview(self) -> None:
-        view = LiveView(self.data_dir, host=self.settings.host, port=self.settings.viser_port)
+        # loopback only, whatever --host: browsers reach it through /live/ with the token
+        view = LiveView(self.data_dir, host=LIVEVIEW_HOST, port=self.settings.viser_port)
         try:
             view.start()
         except (PhrilabError, OSError) as exc:  # the station runs on without it
@@ -266,7 +272,7 @@ class Station:
             trial=self.feed.summary["trial"],
             prompt=self.prompts.current,
             recorder=state["recorder"],
-            liveview=LiveViewLink(url=self.liveview.url) if self.liveview is not None else None,
+            liveview=LiveViewLink(url=LIVEVIEW_PATH) if self.liveview is not None else None,
             storage=Storage.model_validate(state["recorder"]["storage"]),
         )
 

@@ -28,7 +28,7 @@ MAX_TIME_S = 90
 EXCLUDED_PATHS = r"^/api/controller/(estop|reset|tare|restart)$"
 
 
-@pytest.mark.timeout(MAX_TIME_S + 120)
+@pytest.mark.timeout(MAX_TIME_S + 300)
 def test_schemathesis_finds_no_server_error_and_no_schema_violation(
     serve_process: Callable[..., Any], tmp_path: Path
 ) -> None:
@@ -60,9 +60,11 @@ def test_schemathesis_finds_no_server_error_and_no_schema_violation(
         "--request-timeout",
         "20",
         "--no-color",
+        "--wait-for-schema",
+        "120",
     ]
     run = subprocess.run(
-        argv, capture_output=True, text=True, timeout=MAX_TIME_S + 60, cwd=tmp_path
+        argv, capture_output=True, text=True, timeout=MAX_TIME_S + 240, cwd=tmp_path
     )
     out = run.stdout + run.stderr
     summary = out[out.rfind("SUMMARY") :] if "SUMMARY" in out else out[-4000:]

@@ -13,19 +13,24 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import socket
 import sqlite3
+import stat
 import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 from processes import start_session, wait_for
 from sqlalchemy import create_engine
 from sqlalchemy.orm import Session
 from test_api_e2e import FINISHED, wait_phase
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect as ws_connect
 
 from controller.stream import SHM_DIR, stream_name
 from controller.trialfile import read_trial
@@ -98,6 +103,58 @@ def every_logged_sample_stored(data_dir: Path, trial_id: int) -> tuple[int, int]
     return len(got), len(log)
 
 
+def secrets_kept(server: Any, client: Any) -> None:
+    """The token is in no log line (uvicorn logs the WebSocket's URL under -v) and not in the
+    controller's environment; the data directory is the owner's only."""
+    with ws_connect(f"ws://127.0.0.1:{server.port}/ws/operator?token={server.token}") as ws:
+        ws.recv(timeout=10)
+    pid = client.get("/api/controller").json()["supervisor"]["pid"]
+    environ = Path(f"/proc/{pid}/environ").read_bytes()
+    assert server.token.encode() not in environ
+    time.sleep(0.5)
+    logs = server.err_path.read_text()  # the log; stdout's banner hands the operator the token
+    assert "/ws/operator?token=[redacted]" in logs, logs[-2000:]
+    assert server.token not in logs, logs[-2000:]
+    assert stat.S_IMODE(server.data_dir.stat().st_mode) == 0o700
+
+
+def live_view_needs_the_token(server: Any, client: Any) -> None:
+    """viser listens on loopback only; through /live/ nothing without the token, with it the
+    page and the scene's stream."""
+    listening = [
+        line.split()
+        for line in Path("/proc/net/tcp").read_text().splitlines()[1:]
+        if line.split()[3] == "0A"  # LISTEN
+    ]
+    addresses = subprocess.run(["hostname", "-I"], capture_output=True, text=True).stdout.split()
+    base = f"ws://127.0.0.1:{server.port}/live/"
+    assert client.get("/live/", headers={"Authorization": ""}).status_code == 401
+    anonymous = httpx.get(f"http://127.0.0.1:{server.port}/live/", timeout=30)
+    assert anonymous.status_code == 401 and "<html" not in anonymous.text.lower()
+    with ws_connect(base, subprotocols=["viser-v1.1.1"]) as ws:  # type: ignore[list-item]
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=10)
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 4401
+    page = httpx.get(f"http://127.0.0.1:{server.port}/live/?token={server.token}", timeout=30)
+    assert page.status_code == 200 and "<html" in page.text.lower()[:2000]
+    with ws_connect(
+        f"{base}?token={server.token}",
+        subprotocols=["viser-v1.1.1"],
+        max_size=None,  # type: ignore[list-item]
+    ) as ws:
+        assert len(ws.recv(timeout=20)) > 0  # the scene's first message
+    viser_port = next(
+        int(f[1].split(":")[1], 16)
+        for f in listening
+        if f[1].split(":")[0] == "0100007F" and int(f[1].split(":")[1], 16) != server.port
+    )
+    for address in addresses:
+        if ":" in address or address.startswith("127."):
+            continue
+        with pytest.raises(OSError), socket.create_connection((address, viser_port), 2):
+            pass  # refused: viser is not on the network
+
+
 def fill(path: Path) -> None:
     """Write zeros to `path` until the file system is full."""
     block = b"\0" * (1 << 20)
@@ -121,8 +178,12 @@ def test_storage_faults_mid_trial_strand_no_trial(
     tmpfs: Path, serve_process: Callable[..., Any]
 ) -> None:
     data_dir = tmpfs / "data"
-    server = serve_process(data_dir=data_dir)
+    extra = ["--sim-participant", "fast", "--time-scale", "4", "--no-realtime", "-v"]
+    extra += ["--viser-port", "0"]
+    server = serve_process(data_dir=data_dir, extra=extra)
     client = server.client()
+    secrets_kept(server, client)
+    live_view_needs_the_token(server, client)
     session = start_session(client, ["C1"], repetitions=4)
     slots = {t["slot"]: t["id"] for t in session["trials"]}
     figures: dict[str, Any] = {}
@@ -179,6 +240,8 @@ def test_storage_faults_mid_trial_strand_no_trial(
     figures["locked"] = every_logged_sample_stored(data_dir, slots[2])
     assert client.post(f"/api/trials/{slots[3]}/arm").status_code == 200  # nothing stranded
     print("stored/logged samples:", figures)
+    for path in [data_dir / "phrilab.db", *(data_dir / "trials").glob("*.phtrial")]:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
 
     # 4. Stopped while the data directory is read-only: the controller still lets go of
     # its stream (the safe stop's steps each run).

@@ -150,7 +150,8 @@ function updateHeader(snap) {
   const viewUrl = liveviewUrl(snap);
   const link = $("liveview-link");
   link.hidden = !viewUrl;
-  if (viewUrl) setAttr(link, "href", viewUrl);
+  // The live view checks the operator token (server/routes/live.py): hand it over once.
+  if (viewUrl) setAttr(link, "href", viewUrl.startsWith("/live/") && auth.token ? `${viewUrl}?token=${encodeURIComponent(auth.token)}` : viewUrl);
 }
 
 /** The Storage pill: the recorder's database writes going through, or failing since when. */
