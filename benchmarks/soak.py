@@ -117,7 +117,12 @@ def soak(
                 return False
             return bool(state.get("reachable"))
 
-        _wait(up, 120.0, "the server and its controller")
+        try:
+            _wait(up, 300.0, "the server and its controller")
+        except RuntimeError:
+            log.flush()
+            tail = Path(log.name).read_text(errors="replace")[-3000:]
+            raise RuntimeError(f"the server and its controller did not come up:\n{tail}") from None
         protocol = client.post(
             "/api/protocols",
             json={

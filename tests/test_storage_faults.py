@@ -179,7 +179,9 @@ def test_storage_faults_mid_trial_strand_no_trial(
 ) -> None:
     data_dir = tmpfs / "data"
     extra = ["--sim-participant", "fast", "--time-scale", "4", "--no-realtime", "-v"]
-    extra += ["--viser-port", "0"]
+    with socket.socket() as probe:  # a free port for viser (tests run side by side)
+        probe.bind(("127.0.0.1", 0))
+        extra += ["--viser-port", str(probe.getsockname()[1])]
     server = serve_process(data_dir=data_dir, extra=extra)
     client = server.client()
     secrets_kept(server, client)

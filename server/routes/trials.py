@@ -60,9 +60,6 @@ from server.views import find_trial, is_latest, trial_public
 
 router = APIRouter(prefix="/trials", tags=["trials"])
 
-_FIELD = "(?:" + "|".join(RECORD_DTYPE.names or ()) + ")"
-FIELDS_PATTERN = f"^ *{_FIELD} *(?:, *{_FIELD} *)*$"
-"""A comma-separated list of record fields (the OpenAPI says which)."""
 DEFAULT_FIELDS = "seq,t_s,x_m,v_mps,f_int_n,f_h_n,b_nspm,alpha,depth_m,label,truth,phase"
 
 
@@ -167,9 +164,7 @@ def trial_events(
 def trial_samples(
     trial_id: Id,
     db: SessionDep,
-    fields: Annotated[
-        str, Query(description="comma-separated record fields", pattern=FIELDS_PATTERN)
-    ] = DEFAULT_FIELDS,
+    fields: Annotated[str, Query(description="comma-separated record fields")] = DEFAULT_FIELDS,
     max_points: Annotated[int, Query(ge=2, le=100_000)] = 2000,
 ) -> SamplesPublic:
     trial = find_trial(db, trial_id)
