@@ -29,7 +29,7 @@ from processes import start_session, wait_for
 from sqlalchemy import create_engine
 from sqlalchemy.orm import Session
 from test_api_e2e import FINISHED, wait_phase
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
 from controller.stream import SHM_DIR, stream_name
@@ -131,10 +131,9 @@ def live_view_needs_the_token(server: Any, client: Any) -> None:
     assert client.get("/live/", headers={"Authorization": ""}).status_code == 401
     anonymous = httpx.get(f"http://127.0.0.1:{server.port}/live/", timeout=30)
     assert anonymous.status_code == 401 and "<html" not in anonymous.text.lower()
-    with ws_connect(base, subprotocols=["viser-v1.1.1"]) as ws:  # type: ignore[list-item]
-        with pytest.raises(ConnectionClosed) as closed:
-            ws.recv(timeout=10)
-    assert closed.value.rcvd is not None and closed.value.rcvd.code == 4401
+    with pytest.raises(InvalidStatus) as refused:  # closed before the handshake: 403
+        ws_connect(base, subprotocols=["viser-v1.1.1"])  # type: ignore[list-item]
+    assert refused.value.response.status_code == 403
     page = httpx.get(f"http://127.0.0.1:{server.port}/live/?token={server.token}", timeout=30)
     assert page.status_code == 200 and "<html" in page.text.lower()[:2000]
     with ws_connect(
