@@ -22,8 +22,10 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import Depends, FastAPI
+from fastapi.openapi.utils import get_openapi
 from fastapi.staticfiles import StaticFiles
 
 from controller import __version__
@@ -104,4 +106,21 @@ def create_app(settings: Settings, options: ServerOptions | None = None) -> Fast
     app.include_router(live.router)
     app.include_router(pages.router)
     app.mount("/ui", StaticFiles(directory=app.state.ui_dir, check_dir=False), name="ui")
+    app.openapi = lambda: _errors_as_json(app)  # type: ignore[method-assign]
     return app
+
+
+def _errors_as_json(app: FastAPI) -> dict[str, Any]:
+    """The OpenAPI, each error body declared as the JSON it is (FastAPI gives an HTML route's
+    errors its text/html)."""
+    if app.openapi_schema is None:
+        schema = get_openapi(
+            title=app.title, version=app.version, summary=app.summary, routes=app.routes
+        )
+        for operation in (op for path in schema["paths"].values() for op in path.values()):
+            for status, response in operation.get("responses", {}).items():
+                content = response.get("content", {})
+                if status[:1] in "45" and "text/html" in content:
+                    content["application/json"] = content.pop("text/html")
+        app.openapi_schema = schema
+    return app.openapi_schema
