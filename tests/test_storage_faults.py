@@ -58,9 +58,10 @@ def tmpfs(tmp_path: Path) -> Iterator[Path]:
     try:
         yield mnt
     finally:
-        for _ in range(3):  # the read-only bind, then the tmpfs
+        for _ in range(3):  # the read-only bind, then the tmpfs; lazily if still busy
             if subprocess.run(["umount", str(mnt)], capture_output=True).returncode:
-                break
+                if subprocess.run(["umount", "-l", str(mnt)], capture_output=True).returncode:
+                    break
 
 
 def storage(client: Any) -> dict[str, Any]:
