@@ -42,6 +42,7 @@ from server.messages import (
     Prompt,
     PromptMirror,
     State,
+    Storage,
     json_safe,
 )
 from server.migrate import require_head
@@ -53,6 +54,11 @@ from server.session_service import SessionService
 from server.settings import Settings, controller_config
 from server.supervisor import ControllerLaunch, ControllerLink, Supervisor, SupervisorState
 from server.trial_service import TrialService
+
+LIVEVIEW_HOST = "127.0.0.1"
+"""viser's bind address: never reachable from the network without the server's token check."""
+LIVEVIEW_PATH = "/live/"
+"""The live view as browsers open it (server.routes.live, the operator token checked)."""
 
 log = logging.getLogger("phrilab.server")
 
@@ -144,6 +150,7 @@ class Station:
             feed=self.feed,
             session_service=self.session_service,
             data_dir=self.data_dir,
+            limits=settings.safety,
         )
         self.commands = ControllerCommands(
             self.sessions,
@@ -201,7 +208,8 @@ class Station:
             callback(self)
 
     def _start_liveview(self) -> None:
-        view = LiveView(self.data_dir, host=self.settings.host, port=self.settings.viser_port)
+        # loopback only, whatever --host: browsers reach it through /live/ with the token
+        view = LiveView(self.data_dir, host=LIVEVIEW_HOST, port=self.settings.viser_port)
         try:
             view.start()
         except (PhrilabError, OSError) as exc:  # the station runs on without it
@@ -290,7 +298,8 @@ class Station:
             trial=self.feed.summary["trial"],
             prompt=self.prompts.current,
             recorder=state["recorder"],
-            liveview=LiveViewLink(url=self.liveview.url) if self.liveview is not None else None,
+            liveview=LiveViewLink(url=LIVEVIEW_PATH) if self.liveview is not None else None,
+            storage=Storage.model_validate(state["recorder"]["storage"]),
         )
 
     async def _state_loop(self) -> None:

@@ -3,7 +3,7 @@
     GET    /api/trials/{id}/labels                -> TrialLabels (every label, the best of each
                                                      subtask, the trial's time range)
     POST   /api/trials/{id}/labels     LabelCreate -> 201 TrialLabels (a manual onset)
-    DELETE /api/trials/{id}/labels/{label_id}      -> TrialLabels (manual labels only)
+    DELETE /api/trials/{id}/labels/{label_id:int}      -> TrialLabels (manual labels only)
     POST   /api/trials/{id}/labels/auto           -> AutoLabels (suggested onsets, stored as
                                                      `auto` labels; earlier auto labels replaced)
 
@@ -29,7 +29,7 @@ from server.errors import Conflict, NotFound
 from server.models import Label, LabelSource, Subtask, Trial, best_labels
 from server.onsets import onset_s, recorded, seq_at
 from server.samples import load_samples
-from server.schemas import AutoLabels, LabelCreate, LabelPublic, TrialLabels
+from server.schemas import AutoLabels, Id, LabelCreate, LabelPublic, TrialLabels
 from server.views import find_trial
 
 router = APIRouter(prefix="/trials", tags=["labels"])
@@ -61,13 +61,13 @@ def _trial_labels(db: SessionDep, trial: Trial, records: np.ndarray | None = Non
 # ---------------------------------------------------------------------------- routes
 
 
-@router.get("/{trial_id}/labels", response_model=TrialLabels)
-def list_labels(trial_id: int, db: SessionDep) -> TrialLabels:
+@router.get("/{trial_id:int}/labels", response_model=TrialLabels)
+def list_labels(trial_id: Id, db: SessionDep) -> TrialLabels:
     return _trial_labels(db, find_trial(db, trial_id))
 
 
-@router.post("/{trial_id}/labels", response_model=TrialLabels, status_code=201)
-def create_label(trial_id: int, body: LabelCreate, db: SessionDep) -> TrialLabels:
+@router.post("/{trial_id:int}/labels", response_model=TrialLabels, status_code=201)
+def create_label(trial_id: Id, body: LabelCreate, db: SessionDep) -> TrialLabels:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)
     t_first, t_last = float(records["t_s"][0]), float(records["t_s"][-1])
@@ -108,8 +108,8 @@ def create_label(trial_id: int, body: LabelCreate, db: SessionDep) -> TrialLabel
     return _trial_labels(db, trial, records)
 
 
-@router.delete("/{trial_id}/labels/{label_id}", response_model=TrialLabels)
-def delete_label(trial_id: int, label_id: int, db: SessionDep) -> TrialLabels:
+@router.delete("/{trial_id:int}/labels/{label_id:int}", response_model=TrialLabels)
+def delete_label(trial_id: Id, label_id: Id, db: SessionDep) -> TrialLabels:
     trial = find_trial(db, trial_id)
     label = db.get(Label, label_id)
     if label is None or label.trial_id != trial_id:
@@ -124,8 +124,8 @@ def delete_label(trial_id: int, label_id: int, db: SessionDep) -> TrialLabels:
     return _trial_labels(db, trial)
 
 
-@router.post("/{trial_id}/labels/auto", response_model=AutoLabels)
-def suggest_labels(trial_id: int, db: SessionDep) -> AutoLabels:
+@router.post("/{trial_id:int}/labels/auto", response_model=AutoLabels)
+def suggest_labels(trial_id: Id, db: SessionDep) -> AutoLabels:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)
     suggested = suggest_onsets(records)
