@@ -31,7 +31,7 @@ from controller.publisher import Publisher
 from controller.sources import OracleSource, RulesSource, SubtaskSource
 from controller.tare import Tare
 from controller.triallog import TrialLog
-from controller.wire import EventKind, SafetyFlag, TrialPhase
+from controller.wire import EventKind, SafetyFlag, TrialPhase, safety_words
 from controller.wire.commands import (
     AbortRequest,
     ArmRequest,
@@ -223,7 +223,7 @@ class CommandHandler:
             )
         latched = int(loop.safety.latched)
         if latched:
-            raise CommandRefused(f"safety stop latched ({SafetyFlag(latched)!r}): reset it first")
+            raise CommandRefused(f"safety stop latched ({safety_words(latched)}): reset it first")
         self.faults.check_ready()
         state = self.robot_state()
         if state is None:

@@ -61,6 +61,7 @@ class DepthEstimator:
         self.force_n: Value = xp.full(batch, 0.0)  # F_c, N
         self.surface_m: Value = xp.full(batch, np.nan)  # NaN until registered or found
         self.known: Mask = xp.full(batch, False, bool)  # the surface is known
+        self.registered: Mask = xp.full(batch, False, bool)  # ... given at arm, not found
         self.compliance_mpn: Value = xp.full(batch, 0.0)  # 1 / k_reg, 0 = unregistered
         self.depth_m: Value = xp.full(batch, 0.0)
         self.press_m: Value = xp.full(batch, 0.0)  # the compression compensated, m
@@ -73,6 +74,7 @@ class DepthEstimator:
         registered = math.isfinite(stiffness_npm) and stiffness_npm > 0
         self.surface_m = put(self.surface_m, row, float(surface_m))
         self.known = put(self.known, row, math.isfinite(surface_m))
+        self.registered = put(self.registered, row, math.isfinite(surface_m))
         compliance = 1.0 / stiffness_npm if registered else 0.0
         self.compliance_mpn = put(self.compliance_mpn, row, compliance)
         self.force_n = put(self.force_n, row, 0.0)

@@ -156,6 +156,8 @@ class Controller:
             label=int(loop.label),
             depth_m=_finite(float(loop.depth)),
             target_depth_m=float(loop.lifecycle.target_m),
+            surface_x_m=_finite(float(loop.lifecycle.ref_m)),
+            surface_found=bool(self.publisher.surface_found),
             safety=SafetyStatus(
                 latched=latched,
                 flags=[str(f.name) for f in SafetyFlag if f and latched & f] if latched else [],

@@ -17,11 +17,13 @@ from controller.timer import CycleTimer
 from controller.wire import (
     EVENT_DTYPE,
     RECORD_DTYPE,
+    SURFACE_EVENT_CODE,
     EventKind,
     SafetyFlag,
     TrialPhase,
     empty_records,
     encode_text,
+    safety_words,
 )
 
 _ROUTINE = int(SafetyFlag.VELOCITY_LIMIT | SafetyFlag.ACCELERATION_LIMIT)  # not events
@@ -49,6 +51,8 @@ class Publisher:
         self._ev = np.zeros(1, dtype=EVENT_DTYPE)
         self._flags_prev = 0
         self._label_prev = -1
+        self._surface_trial = 0  # the trial whose surface event was written
+        self._surface_by_contact = False
 
     def event(
         self, kind: EventKind, code: int = 0, value: float = float("nan"), text: str = ""
@@ -63,6 +67,23 @@ class Publisher:
         ev["text"] = encode_text(text)
         self.stream.write_event(ev)
         self.events_written += 1
+
+    @property
+    def surface_found(self) -> bool:
+        """The current trial's surface was found by contact (not registered at arm)."""
+        return self._surface_by_contact and self._surface_trial == self.trial_id
+
+    def _surface_event(self) -> None:
+        """Once per trial, when its surface is known: where, and whether contact found it."""
+        estimator = self.loop.lifecycle.estimator
+        if not estimator.known:
+            return
+        surface = float(estimator.surface_m)
+        registered = bool(estimator.registered)
+        self._surface_trial = self.trial_id
+        self._surface_by_contact = not registered
+        how = "registered" if registered else "found by contact"
+        self.event(EventKind.INFO, SURFACE_EVENT_CODE, surface, f"surface {how}")
 
     def publish(self, robot_seq: int, v_sent_mps: float) -> None:
         """This cycle's record (`v_sent_mps`: what the robot driver really sent, 0 when
@@ -104,12 +125,14 @@ class Publisher:
             why = loop.lifecycle.reason[0]
             name = TrialPhase(phase).label
             self.event(EventKind.PHASE, phase, float(depth), f"{name}: {why}" if why else name)
+        if self._surface_trial != self.trial_id and loop.trial_running():
+            self._surface_event()
         if label != self._label_prev and loop.trial_running():
             self.event(EventKind.LABEL, label)
         self._label_prev = label
         new = flags & ~self._flags_prev & ~_ROUTINE
         if new:
-            why = loop.safety.reasons[0] or repr(SafetyFlag(new))
+            why = loop.safety.reasons[0] or safety_words(new)
             self.event(EventKind.SAFETY, new, float(obs.f_int_n), why)
         self._flags_prev = flags
         self.cycle += 1

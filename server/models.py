@@ -152,6 +152,14 @@ UNFINISHED_TRIAL = (TrialStatus.ARMED, TrialStatus.RUNNING)
 """A trial the controller has been given and not finished (at most one per station)."""
 
 
+class RequeueRule(StrEnum):
+    """Where a protocol runs a slot again that has no valid attempt (aborted, faulted, ended
+    before the target, marked invalid)."""
+
+    NEXT = "next"  # the new attempt is the next trial armed
+    END = "end"  # ... after every slot not yet run, in the order they were re-queued
+
+
 class Subtask(StrEnum):
     """Subtasks whose onset a label marks (Idle is what precedes Driving)."""
 
@@ -258,6 +266,11 @@ class Protocol(Base):
     target_depth_m: Mapped[float] = mapped_column(Float, default=0.005)
     """Drill depth at which RETRACT appears, m (paper: 5 mm)."""
     locked: Mapped[bool] = mapped_column(Boolean, default=False)
+    requeue: Mapped[RequeueRule] = mapped_column(
+        _enum(RequeueRule, "requeue"), default=RequeueRule.NEXT, server_default="next"
+    )
+    """Where a slot left without a valid attempt runs again: `next` (right away) or `end`
+    (after every slot not yet run)."""
     created_at: Mapped[datetime] = mapped_column(default=utc_now)
 
     sessions: Mapped[list[StudySession]] = relationship(back_populates="protocol")
@@ -281,7 +294,14 @@ class Protocol(Base):
         raise InputError(f"protocol {self.name!r} has no condition {name!r}")
 
 
-PROTOCOL_DESIGN_FIELDS = ("conditions", "repetitions", "order_policy", "seed", "target_depth_m")
+PROTOCOL_DESIGN_FIELDS = (
+    "conditions",
+    "repetitions",
+    "order_policy",
+    "seed",
+    "target_depth_m",
+    "requeue",
+)
 
 
 @event.listens_for(Protocol, "before_update")
@@ -378,9 +398,20 @@ class Trial(Base):
     model_sha256: Mapped[str | None] = mapped_column(String(64))
     """SHA-256 of the classifier model the controller ran (hex)."""
     surface_x_m: Mapped[float | None] = mapped_column(Float)
-    """Position X of the workpiece surface at Contact onset, m (robot frame); None before."""
+    """Position X of the workpiece surface, m (robot frame): the registered one given at arm,
+    else where the controller's contact criterion found it (tool-side force); None before."""
     target_depth_m: Mapped[float] = mapped_column(Float)
     """Depth at which RETRACT appears, m."""
+    subtask_source: Mapped[str | None] = mapped_column(String(200))
+    """What drove the adaptation: `oracle` (simulation ground truth), `rules`, or
+    `model NAME sha256:HASH12` (set at arm)."""
+    run_index: Mapped[int | None] = mapped_column(Integer)
+    """Order in which the session's attempts were armed (1 = first); None until armed."""
+    max_depth_m: Mapped[float | None] = mapped_column(Float)
+    """Deepest depth the controller measured in the trial, m (set when it finished)."""
+    incomplete_reason: Mapped[str | None] = mapped_column(Text)
+    """Why a finished trial did not reach the target (aborted, faulted, ended early); None
+    when it did, or before it finished."""
     notes: Mapped[str | None] = mapped_column(Text)
     invalid: Mapped[bool] = mapped_column(Boolean, default=False)
     invalid_reason: Mapped[str | None] = mapped_column(Text)
@@ -536,6 +567,11 @@ class ClassifierModel(Base):
     active: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(default=utc_now)
     activated_at: Mapped[datetime | None] = mapped_column()
+    evaluation: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    """The activation gate's evaluation on held-out recordings (server.model_gate): per-class
+    accuracy, detection delays, false transitions, the floor and the verdict."""
+    activation_reason: Mapped[str | None] = mapped_column(Text)
+    """Why the operator activated it below the floor (None: it passed, or never activated)."""
 
     @classmethod
     def from_bytes(

@@ -27,7 +27,7 @@ from pydantic import (
     model_serializer,
 )
 
-from server.models import Handedness, SessionStatus, Sex, Subtask, TrialStatus
+from server.models import Handedness, RequeueRule, SessionStatus, Sex, Subtask, TrialStatus
 from server.orders import MAX_SEED, OrderPolicy
 
 ParticipantCode = Annotated[
@@ -208,6 +208,10 @@ class ProtocolCreate(_Body):
     seed: Annotated[int, Field(ge=0, le=MAX_SEED)] | None = None
     """Seed of the order's shuffle; None draws one (it is stored either way)."""
     target_depth_m: TargetDepth = 0.005
+    requeue: RequeueRule = RequeueRule.NEXT
+    """Where a slot without a valid attempt (aborted, faulted, ended before the target,
+    marked invalid) runs again: `next` (default: right away, the drawn order otherwise kept)
+    or `end` (after every slot not yet run)."""
 
 
 class ProtocolUpdate(_Body):
@@ -224,6 +228,7 @@ class ProtocolUpdate(_Body):
     order_policy: OrderPolicy | None = None
     seed: Annotated[int, Field(ge=0, le=MAX_SEED)] | None = None
     target_depth_m: TargetDepth | None = None
+    requeue: RequeueRule | None = None
 
 
 class ProtocolPublic(_Public):
@@ -236,6 +241,8 @@ class ProtocolPublic(_Public):
     order_policy: OrderPolicy
     seed: int
     target_depth_m: float
+    requeue: RequeueRule
+    """Where a slot without a valid attempt runs again (`next` or `end`)."""
     locked: bool
     created_at: datetime
     n_slots: int
@@ -283,6 +290,15 @@ class TrialPublic(_Public):
     controller_trial_id: int | None
     model_id: int | None
     model_sha256: str | None
+    subtask_source: str | None
+    """What drove the adaptation: `oracle` (simulation ground truth), `rules` or
+    `model NAME sha256:HASH12`; None before the arm."""
+    run_index: int | None
+    """Order in which the session's attempts were armed (1 = first)."""
+    max_depth_m: float | None
+    """Deepest depth the controller measured, m (once finished)."""
+    incomplete_reason: str | None
+    """Why the finished trial did not reach the target (aborted, faulted, ended early)."""
     created_at: datetime
 
 
@@ -389,6 +405,12 @@ class TrialMetricsPublic(BaseModel):
     label_ids: dict[str, int]
     n_samples: int
     """Records analysed (the trial's start up to the target)."""
+    complete: bool = True
+    """Whether the trial completed and reached the target; False: the metrics describe an
+    incomplete trial (`incomplete_reason`) and analysis excludes it."""
+    incomplete_reason: str | None = None
+    excluded_reason: str | None = None
+    """Why analysis (analysis.trials) leaves the trial out; None when it counts."""
 
 
 class SamplesPublic(BaseModel):
@@ -460,6 +482,10 @@ class SessionPublic(_Public):
     """The pending newest attempt of the first slot that has one: what the console arms."""
     active_trial_id: int | None
     """The attempt armed or running now, if any."""
+    missing_slots: list[int]
+    """Slots (0-based) without a completed, valid attempt that reached the target."""
+    next_slot: int | None
+    """Slot (0-based) of `next_trial_id`: the header, the runner and the dialogs name it."""
     station: str | None
     notes: str | None
     created_at: datetime
@@ -512,9 +538,20 @@ class ModelPublic(BaseModel):
     activated_at: datetime | None
     metrics: dict[str, Any] | None
     """Validation metrics from the file's header."""
+    evaluation: dict[str, Any] | None = None
+    """The activation gate's evaluation on held-out recordings (server.model_gate)."""
+    activation_reason: str | None = None
+    """Why it was activated below the gate's floor, when it was."""
     training_fingerprint: str | None
     notes: str | None
     header: ModelHeader
+
+
+class ModelActivate(_Body):
+    """Activating a model: below the gate's floor (or with no held-out recording to evaluate
+    on) it needs the operator's reason, which is recorded with the model."""
+
+    reason: Reason | None = None
 
 
 class ModelsPublic(BaseModel):

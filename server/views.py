@@ -12,6 +12,7 @@ from server.errors import NotFound
 from server.models import (
     ACTIVE_SESSION,
     UNFINISHED_TRIAL,
+    RequeueRule,
     StudySession,
     Trial,
     TrialStatus,
@@ -38,27 +39,39 @@ def latest_attempts(trials: list[Trial]) -> dict[int, Trial]:
     return latest
 
 
+def counts(trial: Trial) -> bool:
+    """Whether an attempt fills its slot: completed, valid and it reached the target."""
+    return trial.status is TrialStatus.COMPLETED and not trial.invalid and not trial.incomplete_reason
+
+
+def queue_order(trials: list[Trial], rule: RequeueRule) -> list[Trial]:
+    """Pending newest attempts in the order they are to be armed: slot order for `next` (a
+    re-queued slot runs before the slots after it); for `end` every first attempt in slot order,
+    then the re-queued ones in the order they were queued."""
+    latest = latest_attempts(trials)
+    pending = [t for t in latest.values() if t.status is TrialStatus.PENDING]
+    if rule is RequeueRule.END:
+        return sorted(pending, key=lambda t: (t.attempt > 1, t.id if t.attempt > 1 else t.slot))
+    return sorted(pending, key=lambda t: t.slot)
+
+
 def progress(session: StudySession) -> dict[str, Any]:
-    """current_slot, n_slots, n_completed, next_trial_id, active_trial_id of a loaded
-    session."""
+    """current_slot, n_slots, n_completed, next_trial_id, next_slot, missing_slots,
+    active_trial_id of a loaded session."""
     n_slots = len(session.condition_order)
-    latest = latest_attempts(list(session.trials))
-    done = [
-        slot in latest and latest[slot].status is TrialStatus.COMPLETED and not latest[slot].invalid
-        for slot in range(n_slots)
-    ]
+    trials = list(session.trials)
+    latest = latest_attempts(trials)
+    done = [slot in latest and counts(latest[slot]) for slot in range(n_slots)]
     current = next((slot for slot in range(n_slots) if not done[slot]), n_slots)
-    pending = [
-        latest[slot].id
-        for slot in range(n_slots)
-        if slot in latest and latest[slot].status is TrialStatus.PENDING
-    ]
-    active = [t.id for t in session.trials if t.status in UNFINISHED_TRIAL]
+    queue = queue_order(trials, RequeueRule(session.protocol.requeue))
+    active = [t.id for t in trials if t.status in UNFINISHED_TRIAL]
     return {
         "current_slot": current,
         "n_slots": n_slots,
         "n_completed": sum(done),
-        "next_trial_id": pending[0] if pending else None,
+        "next_trial_id": queue[0].id if queue else None,
+        "next_slot": queue[0].slot if queue else None,
+        "missing_slots": [slot for slot in range(n_slots) if not done[slot]],
         "active_trial_id": active[0] if active else None,
     }
 

@@ -29,6 +29,7 @@ from controller.wire.records import (
     RECORD_DTYPE,
     SCHEMA_VERSION,
     STOPPING_FLAGS,
+    SURFACE_EVENT_CODE,
     EventKind,
     SafetyFlag,
     TrialPhase,
@@ -37,6 +38,7 @@ from controller.wire.records import (
     encode_text,
     layout,
     phase_label,
+    safety_words,
 )
 from controller.wire.status import ControllerStatus
 
@@ -51,6 +53,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "SOURCES",
     "STOPPING_FLAGS",
+    "SURFACE_EVENT_CODE",
     "Command",
     "ControllerStatus",
     "EventKind",
@@ -65,4 +68,5 @@ __all__ = [
     "layout",
     "parse_command",
     "phase_label",
+    "safety_words",
 ]

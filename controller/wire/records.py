@@ -159,6 +159,37 @@ class EventKind(IntEnum):
     INFO = 6  # text: anything worth keeping (model loaded, OS grants, ...)
 
 
+SURFACE_EVENT_CODE: Final = 1000
+"""`code` of the INFO event a trial gets once its workpiece surface is known (registered at
+arm, or found by the depth estimator's contact criterion); `value`: the surface X, m (robot
+frame). Clear of the Fault codes other INFO events carry."""
+
+
+def safety_words(bits: int) -> str:
+    """SafetyFlag bits as words for people ("e-stop, force limit"); "none" for 0."""
+    names = [_FLAG_WORDS.get(f, (f.name or "").lower()) for f in SafetyFlag if f and bits & f]
+    unknown = bits & ~sum(int(f) for f in SafetyFlag)
+    if unknown:
+        names.append(f"unknown flag bits {unknown:#x}")
+    return ", ".join(names) or "none"
+
+
+_FLAG_WORDS: Final = {
+    SafetyFlag.VELOCITY_LIMIT: "velocity limit",
+    SafetyFlag.ACCELERATION_LIMIT: "acceleration limit",
+    SafetyFlag.FORCE_LIMIT: "force limit",
+    SafetyFlag.WORKSPACE: "workspace limit",
+    SafetyFlag.ESTOP: "e-stop",
+    SafetyFlag.NONFINITE: "invalid sensor value",
+    SafetyFlag.SOURCE_FALLBACK: "subtask source fallback",
+    SafetyFlag.PASSIVITY: "passivity warning",
+    SafetyFlag.ROBOT_FAULT: "robot fault",
+    SafetyFlag.LOG_FAULT: "trial log fault",
+    SafetyFlag.PARAMETER_INVALID: "invalid parameter",
+    SafetyFlag.DEPTH_LIMIT: "depth limit",
+}
+
+
 def empty_records(n: int) -> np.ndarray:
     """n zeroed records, labels and truth set to unknown (-1)."""
     rec = np.zeros(n, dtype=RECORD_DTYPE)

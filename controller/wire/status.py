@@ -97,3 +97,5 @@ class ControllerStatus(msgspec.Struct):
     os: dict[str, Scalar]  # what the OS granted (controller.realtime)
     channel: ChannelStatus
     trial_log: TrialLogStatus
+    surface_x_m: float | None = None  # the trial's workpiece surface X once known, m
+    surface_found: bool = False  # True: found by the contact criterion; False: registered
