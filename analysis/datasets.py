@@ -45,7 +45,7 @@ from controller.mlp import TRANSFORMS, feature_transform
 from controller.sources import FEATURES
 from controller.subtask import N_CLASSES, NAMES
 from controller.trialfile import SUFFIX, read_trial
-from controller.wire import TrialPhase
+from controller.wire import target_index
 
 SplitBy = Literal["trial", "participant"]
 
@@ -83,8 +83,8 @@ class LabelledTrial:
 
 def retract_index(records: np.ndarray) -> int:
     """First sample at or after RETRACT (phase TARGET), or len(records)."""
-    hit = np.flatnonzero(records["phase"] >= TrialPhase.TARGET)
-    return int(hit[0]) if hit.size else len(records)
+    end = target_index(records["phase"])
+    return len(records) if end is None else end
 
 
 def _digest(records: np.ndarray) -> str:

@@ -145,6 +145,15 @@ def transition_delays(
     return out
 
 
+def false_transitions(truth: np.ndarray, processed: np.ndarray) -> int:
+    """Changes of the processed label to a class the truth is not in at that sample (a
+    phantom Contact, a Driving that flickers back to Idle, ...); samples of unknown truth
+    (-1) are not counted."""
+    changed = np.flatnonzero(processed[1:] != processed[:-1]) + 1
+    wrong = (processed[changed] != truth[changed]) & (truth[changed] >= 0)
+    return int(wrong.sum())
+
+
 # ---------------------------------------------------------------------------------- labellers
 
 Labeller = Callable[[Sequence[LabelledTrial]], list[np.ndarray]]
@@ -263,6 +272,7 @@ class TrialResult:
     raw_accuracy: float
     processed_accuracy: float
     delays_ms: dict[str, float | None | bool]
+    false_transitions: int = 0  # of the processed labels (false_transitions)
 
 
 @dataclass
@@ -290,6 +300,7 @@ class Evaluation:
             "raw": block(self.raw),
             "processed": block(self.processed),
             "delay_ms": {k: v.to_dict() for k, v in self.delays.items()},
+            "false_transitions": sum(t.false_transitions for t in self.trials),
         }
 
 
@@ -339,6 +350,7 @@ def evaluate(
                 raw_accuracy=float((item[0] == item[1]).mean()) if n else 0.0,
                 processed_accuracy=float((item[0] == item[2]).mean()) if n else 0.0,
                 delays_ms=d,
+                false_transitions=false_transitions(t.labels[:end], proc[:end]),
             )
         )
 

@@ -424,11 +424,11 @@ def signals_from_records(rec: np.ndarray) -> TrialSignals:
     """The analysed part of a trial's records (controller.wire.RECORD_DTYPE): from the start
     to the target depth (RETRACT), as the paper's recordings end there, with the ground-truth
     labels when the trial has them (the simulation), else the processed labels."""
-    from controller.wire import TrialPhase
+    from controller.wire import target_index
 
-    reached = np.flatnonzero(rec["phase"] >= TrialPhase.TARGET)
-    if reached.size:
-        rec = rec[: reached[0]]
+    end = target_index(rec["phase"])
+    if end is not None:
+        rec = rec[:end]
     label = rec["truth"] if (rec["truth"] >= 0).any() else rec["label"]
     return TrialSignals(
         t_s=rec["t_s"].astype(float),

@@ -433,6 +433,7 @@ def fit(data: Dataset, config: TrainConfig, progress: ProgressFn | None = None) 
             "split_seed": data.config.seed,
             "whole_trial": data.config.whole_trial,
             "validation_keys": sorted(data.validation.keys),
+            "train_keys": sorted(data.train.keys),
         },
         history=history,
         best_epoch=best_epoch,

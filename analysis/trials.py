@@ -37,7 +37,7 @@ from analysis.metrics import (
 )
 from controller import subtask
 from controller.errors import InputError
-from controller.wire import TrialPhase
+from controller.wire import TrialPhase, target_index
 
 ONSET_TOLERANCE_S: Final = 1e-6
 """A record counts as at or after an onset if its t_s is no more than this before it (float
@@ -188,8 +188,7 @@ def _not_completed_reason(meta: TrialMeta) -> str:
 
 
 def _target_index(records: np.ndarray) -> int | None:
-    reached = np.flatnonzero(records["phase"] >= TrialPhase.TARGET)
-    return int(reached[0]) if reached.size else None
+    return target_index(records["phase"])
 
 
 def analysed_signals(

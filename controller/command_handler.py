@@ -181,6 +181,12 @@ class CommandHandler:
     ) -> tuple[SubtaskSource, ModelInfo | None]:
         """A fresh subtask source for a trial, and what identifies its model."""
         if source == "oracle":
+            if self.cfg.robot != "sim":
+                # Ground truth exists only in the simulation: elsewhere it would steer blind.
+                raise CommandRefused(
+                    "source: 'oracle' is the simulation's ground truth and the robot "
+                    f"{self.cfg.robot!r} is not simulated: use 'rules' or a model"
+                )
             return OracleSource(1), None
         if source == "rules":
             return RulesSource(1, self.cfg.rate_hz), None

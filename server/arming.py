@@ -34,6 +34,8 @@ class ModelChoice:
     """SHA-256 of the file, hex."""
     model_id: int | None
     """Its id in the registry (None: a file given by path)."""
+    name: str = ""
+    """Its registry name (or the file's name)."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,14 @@ class ArmOrder:
     source: str
     """The subtask source: oracle, rules or model."""
     model: ModelChoice | None
+
+    @property
+    def source_text(self) -> str:
+        """What the trial row records as its subtask source: `oracle`, `rules` or
+        `model NAME sha256:HASH12`."""
+        if self.model is None:
+            return self.source
+        return f"model {self.model.name} sha256:{self.model.sha256[:12]}"
 
     def fields(self) -> dict[str, Any]:
         """The arm command's fields."""
@@ -69,10 +79,12 @@ class ArmOrder:
         return {k: v for k, v in self.fields().items() if k != "condition"}
 
 
-def arm_order(s: Session, trial: Trial, body: TrialArm, data_dir: Path) -> ArmOrder:
+def arm_order(
+    s: Session, trial: Trial, body: TrialArm, data_dir: Path, *, simulated: bool = True
+) -> ArmOrder:
     """The trial's arm command. The source: as given; else the registry's active model (or
-    the given model file); else the simulation's ground truth (oracle). InputError naming the
-    field the request or the condition lacks."""
+    the given model file); else the simulation's ground truth (oracle), which only a
+    `simulated` robot has. InputError naming the field the request or the condition lacks."""
     condition = trial.condition
     if condition.get("schedule") == "distance" and body.surface_x_m is None:
         raise InputError(
@@ -83,10 +95,21 @@ def arm_order(s: Session, trial: Trial, body: TrialArm, data_dir: Path) -> ArmOr
     if body.source in (None, "model") and not body.model:
         registered = active_model(s)
     source = body.source or ("model" if body.model or registered else "oracle")
+    if source == "oracle" and not simulated:
+        raise InputError(
+            "source: the simulation ground truth (oracle) exists only with the simulated robot"
+            + (
+                ": choose rules or a model"
+                if body.source
+                else ": no model is active, so choose rules or activate a model"
+            )
+        )
     model: ModelChoice | None = None
     if source == "model" and registered is not None:
         path = model_path(data_dir, registered).resolve()
-        model = ModelChoice(path=path, sha256=registered.sha256, model_id=registered.id)
+        model = ModelChoice(
+            path=path, sha256=registered.sha256, model_id=registered.id, name=registered.name
+        )
     elif source == "model":
         if not body.model:
             raise InputError(
@@ -96,7 +119,7 @@ def arm_order(s: Session, trial: Trial, body: TrialArm, data_dir: Path) -> ArmOr
         if not path.is_file():
             raise InputError(f"model: no model file {body.model!r}")
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
-        model = ModelChoice(path=path.resolve(), sha256=digest, model_id=None)
+        model = ModelChoice(path=path.resolve(), sha256=digest, model_id=None, name=path.name)
     elif body.model:
         raise InputError(f"model: a model file needs source 'model', not {source!r}")
     return ArmOrder(

@@ -163,6 +163,8 @@ class State(ServerMessage):
     """The armed or running trial (TrialPublic), if any."""
     prompt: Prompt
     """What the prompt page shows now."""
+    prompt_clients: int = 0
+    """Prompt pages connected now (0: the participant sees nothing; arming asks first)."""
     recorder: dict[str, Any]
     """The recorder's counters (Recorder.stats())."""
     liveview: LiveViewLink | None

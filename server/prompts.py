@@ -132,7 +132,12 @@ def prompt_for(inputs: PromptInputs) -> dict[str, Any]:
         "target_mm": round(inputs.target_depth_m * 1e3, 2),
         "phase": phase_label(phase),
         "label": inputs.label,
-        "trial": {"number": inputs.trial_number, "of": inputs.n_trials} if of else None,
+        # The complete screen ends the session: no "Trial 1 of 6" left under "Thank you".
+        "trial": (
+            {"number": inputs.trial_number, "of": inputs.n_trials}
+            if of and screen is not Screen.COMPLETE
+            else None
+        ),
     }
 
 
@@ -267,6 +272,12 @@ class PromptHub:
                 phase = changes.get("phase", self._inputs.phase)
                 if phase == TrialPhase.CONTACT and self._inputs.phase == TrialPhase.CONTACT:
                     changes["depth_m"] = max(changes["depth_m"], self._inputs.depth_m)
+            if changes.get("controller") is ControllerState.DOWN and (
+                TrialPhase(changes.get("phase", self._inputs.phase)).running
+            ):
+                # A controller that died faults its trial: never show its old progress again.
+                changes["phase"] = int(TrialPhase.FAULTED)
+                changes["depth_m"] = 0.0
             inputs = replace(self._inputs, **changes) if changes else self._inputs
             self._inputs = inputs
             prompt = prompt_for(inputs)

@@ -53,6 +53,8 @@ def describe(model: ClassifierModel) -> dict[str, Any]:
         "metrics": model.metrics,
         "training_fingerprint": model.training_fingerprint,
         "notes": model.notes,
+        "evaluation": model.evaluation,
+        "activation_reason": model.activation_reason,
         "header": header,
     }
 

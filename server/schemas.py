@@ -290,14 +290,14 @@ class TrialPublic(_Public):
     controller_trial_id: int | None
     model_id: int | None
     model_sha256: str | None
-    subtask_source: str | None
+    subtask_source: str | None = None
     """What drove the adaptation: `oracle` (simulation ground truth), `rules` or
     `model NAME sha256:HASH12`; None before the arm."""
-    run_index: int | None
+    run_index: int | None = None
     """Order in which the session's attempts were armed (1 = first)."""
-    max_depth_m: float | None
+    max_depth_m: float | None = None
     """Deepest depth the controller measured, m (once finished)."""
-    incomplete_reason: str | None
+    incomplete_reason: str | None = None
     """Why the finished trial did not reach the target (aborted, faulted, ended early)."""
     created_at: datetime
 
@@ -482,9 +482,9 @@ class SessionPublic(_Public):
     """The pending newest attempt of the first slot that has one: what the console arms."""
     active_trial_id: int | None
     """The attempt armed or running now, if any."""
-    missing_slots: list[int]
+    missing_slots: list[int] = []
     """Slots (0-based) without a completed, valid attempt that reached the target."""
-    next_slot: int | None
+    next_slot: int | None = None
     """Slot (0-based) of `next_trial_id`: the header, the runner and the dialogs name it."""
     station: str | None
     notes: str | None

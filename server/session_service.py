@@ -22,6 +22,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from controller.errors import InputError
+from controller.wire import TrialPhase
 from server.console_feed import ConsoleFeed
 from server.errors import Conflict, NotFound
 from server.journal import operator_event
@@ -174,8 +175,8 @@ class SessionService:
                 )
             if session.participant.consented_at is None:
                 raise Conflict(
-                    f"participant {session.participant.code} has no consent recorded "
-                    "(set consented_at first)"
+                    f"participant {session.participant.code} has no consent recorded: "
+                    "record the date of consent on the Participants page first"
                 )
             other = active_session(s, self.station)
             if other is not None:
@@ -192,6 +193,8 @@ class SessionService:
         self.prompts.update(
             cause="session",
             session_status="running",
+            phase=int(TrialPhase.NONE),  # a new session: nothing of the last one's trials
+            depth_m=0.0,
             trial_number=1,
             n_trials=n_slots,
             target_depth_m=target,

@@ -125,6 +125,10 @@ class Settings(BaseSettings):
     max_body_bytes: int = 16 * 1024 * 1024
     """Largest HTTP request body accepted, bytes (model uploads are the largest)."""
 
+    model_floor: float = Field(default=0.8, ge=0.0, le=1.0)
+    """The model gate's floor: the lowest per-class accuracy (processed labels, held-out
+    recordings) at which a model is activated without the operator's reason, 0-1."""
+
     station: str = Field(default_factory=socket.gethostname)
     """This station's name (sessions record where they ran); the host name by default."""
 

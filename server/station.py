@@ -143,6 +143,7 @@ class Station:
             feed=self.feed,
             session_service=self.session_service,
             data_dir=self.data_dir,
+            simulated=settings.robot == "sim",
         )
         self.commands = ControllerCommands(
             self.sessions,
@@ -263,6 +264,7 @@ class Station:
             session=self.feed.summary["session"],
             trial=self.feed.summary["trial"],
             prompt=self.prompts.current,
+            prompt_clients=self.prompts.hub.clients,
             recorder=state["recorder"],
             liveview=LiveViewLink(url=self.liveview.url) if self.liveview is not None else None,
         )

@@ -17,6 +17,7 @@ import threading
 from datetime import UTC, datetime
 from pathlib import Path
 
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from controller.errors import InputError
@@ -27,6 +28,7 @@ from server.journal import operator_event
 from server.models import (
     ACTIVE_SESSION,
     UNFINISHED_TRIAL,
+    Event,
     SessionStatus,
     StudySession,
     Trial,
@@ -38,7 +40,7 @@ from server.recorder.phases import runs_trial
 from server.schemas import TrialArm, TrialPublic, TrialRedo, TrialUpdate
 from server.session_service import SessionService
 from server.supervisor import ControllerLink, ControllerRefused, ControllerUnavailable
-from server.views import active_trial, find_trial, is_latest
+from server.views import active_trial, counts, find_trial, is_latest
 
 WAIT_FINISH_S = 3.0
 """How long abort/end wait for the recorder to finish the trial before answering, s."""
@@ -49,6 +51,7 @@ class TrialService:
 
     lock: the station's one lock over session and trial changes (the session service's).
     data_dir: where registered models are written for the controller to load.
+    simulated: the station's robot is the simulation (only then the oracle source exists).
     """
 
     def __init__(
@@ -64,6 +67,7 @@ class TrialService:
         session_service: SessionService,
         data_dir: Path,
         wait_finish_s: float = WAIT_FINISH_S,
+        simulated: bool = True,
     ) -> None:
         self.sessions = sessions
         self.station = station
@@ -75,6 +79,7 @@ class TrialService:
         self.session_service = session_service
         self.data_dir = Path(data_dir)
         self.wait_finish_s = wait_finish_s
+        self.simulated = simulated  # the robot is the simulation: oracle is allowed
         self.software_version_id: int | None = None
         self._finished: dict[int, threading.Event] = {}
 
@@ -90,7 +95,7 @@ class TrialService:
                 trial = find_trial(s, trial_id)
                 session = trial.session
                 self._check_armable(s, trial, session)
-                order = arm_order(s, trial, body, self.data_dir)
+                order = arm_order(s, trial, body, self.data_dir, simulated=self.simulated)
                 self.link.check_available()
                 trial.status = TrialStatus.ARMED
                 trial.started_at = datetime.now(UTC)
@@ -98,6 +103,10 @@ class TrialService:
                 trial.surface_x_m = body.surface_x_m
                 trial.model_sha256 = order.model.sha256 if order.model else None
                 trial.model_id = order.model.model_id if order.model else None
+                trial.subtask_source = order.source_text
+                trial.run_index = 1 + max(
+                    (t.run_index or 0 for t in session.trials if t.id != trial.id), default=0
+                )
                 trial.software_version_id = self.software_version_id or trial.software_version_id
                 operator_event(
                     s, "arm", session_id=session.id, trial_id=trial.id, details=order.details()
@@ -133,6 +142,8 @@ class TrialService:
                 trial.surface_x_m = None
                 trial.model_sha256 = None
                 trial.model_id = None
+                trial.subtask_source = None
+                trial.run_index = None
             operator_event(s, why, session_id=session_id, trial_id=trial_id)
 
     def _check_armable(self, s: Session, trial: Trial, session: StudySession) -> None:
@@ -238,7 +249,8 @@ class TrialService:
                         else "abort it first, then redo it"
                     )
                 )
-            if not is_latest(s, trial):
+            queued = self._queued_after(s, trial)
+            if queued is None and not is_latest(s, trial):
                 raise Conflict(
                     f"trial {trial_id} is not the newest attempt of slot {trial.slot}: "
                     "redo the newest one"
@@ -246,19 +258,8 @@ class TrialService:
             if body.mark_invalid and not trial.invalid:
                 trial.invalid = True
                 trial.invalid_reason = "redone" + (f": {body.reason}" if body.reason else "")
-            new = Trial(
-                session_id=trial.session_id,
-                slot=trial.slot,
-                attempt=trial.attempt + 1,
-                condition_name=trial.condition_name,
-                condition=trial.condition,
-                status=TrialStatus.PENDING,
-                target_depth_m=trial.target_depth_m,
-                simulated=trial.simulated,
-                software_version_id=self.software_version_id,
-            )
-            s.add(new)
-            s.flush()
+            # A slot left without a valid attempt was re-queued already: that attempt is the redo.
+            new = queued or self._new_attempt(s, trial)
             operator_event(
                 s,
                 "redo",
@@ -270,6 +271,67 @@ class TrialService:
         self.feed.trial_changed(trial_id)
         self.feed.session_changed(session_id)
         return self.feed.trial_changed(new_id)
+
+    def _new_attempt(self, s: Session, trial: Trial) -> Trial:
+        """A new pending attempt of the trial's slot (flushed: it has its id)."""
+        new = Trial(
+            session_id=trial.session_id,
+            slot=trial.slot,
+            attempt=trial.attempt + 1,
+            condition_name=trial.condition_name,
+            condition=trial.condition,
+            status=TrialStatus.PENDING,
+            target_depth_m=trial.target_depth_m,
+            simulated=trial.simulated,
+            software_version_id=self.software_version_id,
+        )
+        s.add(new)
+        s.flush()
+        return new
+
+    @staticmethod
+    def _queued_after(s: Session, trial: Trial) -> Trial | None:
+        """The pending attempt re-queued right after this one (its slot's newest), if this
+        one was not redone yet."""
+        newest = s.scalar(
+            select(Trial)
+            .where(Trial.session_id == trial.session_id, Trial.slot == trial.slot)
+            .order_by(Trial.attempt.desc())
+            .limit(1)
+        )
+        if newest is None or newest.status is not TrialStatus.PENDING:
+            return None
+        if newest.attempt != trial.attempt + 1:
+            return None
+        redone = s.scalar(
+            select(func.count()).where(Event.trial_id == trial.id, Event.text == "redo")
+        )
+        return None if redone else newest
+
+    def _requeue(self, s: Session, trial: Trial, why: str) -> int | None:
+        """Queue a new attempt of a slot its newest, finished attempt leaves without a valid
+        trial (the protocol's `requeue` rule places it: server.views.queue_order). The new
+        trial's id; None when the slot counts or the session is over."""
+        if trial.session.status not in ACTIVE_SESSION or not trial.status.finished:
+            return None
+        if counts(trial) or not is_latest(s, trial):
+            return None
+        new = self._new_attempt(s, trial)
+        operator_event(
+            s,
+            "requeue",
+            session_id=trial.session_id,
+            trial_id=trial.id,
+            details={"new_trial_id": new.id, "reason": why, "rule": trial.session.protocol.requeue},
+        )
+        return new.id
+
+    def requeue_finished(self, trial_id: int) -> int | None:
+        """After a trial finished: re-queue its slot if it did not fill it."""
+        with self.lock, self.sessions.begin() as s:
+            trial = find_trial(s, trial_id)
+            why = trial.incomplete_reason or trial.invalid_reason or trial.status.value
+            return self._requeue(s, trial, why)
 
     def invalidate(self, trial_id: int, reason: str) -> TrialPublic:
         with self.lock, self.sessions.begin() as s:
@@ -283,7 +345,10 @@ class TrialService:
                 trial_id=trial_id,
                 details={"reason": reason},
             )
+            new_id = self._requeue(s, trial, f"marked invalid: {reason}")
             session_id = trial.session_id
+        if new_id is not None:
+            self.feed.trial_changed(new_id)
         self.feed.session_changed(session_id)
         return self.feed.trial_changed(trial_id)
 
@@ -308,7 +373,12 @@ class TrialService:
                     trial_id=trial_id,
                     details={"reason": trial.invalid_reason},
                 )
+            new_id = None
+            if trial.invalid:
+                new_id = self._requeue(s, trial, f"marked invalid: {trial.invalid_reason}")
             session_id = trial.session_id
+        if new_id is not None:
+            self.feed.trial_changed(new_id)
         self.feed.session_changed(session_id)
         return self.feed.trial_changed(trial_id)
 
@@ -318,6 +388,9 @@ class TrialService:
         """The recorder changed a trial's status (running, or finished): a finished one may
         complete its session, and wakes an abort or end waiting for it."""
         if status.finished:
+            new_id = self.requeue_finished(trial_id)
+            if new_id is not None:
+                self.feed.trial_changed(new_id)
             session_id = self.session_service.trial_finished(trial_id)
             waiter = self._finished.get(trial_id)
             if waiter is not None:

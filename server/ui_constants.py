@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from controller import subtask
-from controller.wire import STOPPING_FLAGS, EventKind, SafetyFlag, TrialPhase
+from controller.wire import SAFETY_WORDS, STOPPING_FLAGS, EventKind, SafetyFlag, TrialPhase
 from server.messages import (
     CLIENT_MESSAGES,
     CLOSE_UNAUTHORIZED,
@@ -36,20 +36,7 @@ from server.supervisor import SupervisorState
 OUTPUT: Final = Path(__file__).resolve().parent.parent / "ui" / "generated" / "wire.js"
 COMMAND: Final = "phrilab gen-ui"
 
-SAFETY_TEXT: Final[Mapping[SafetyFlag, str]] = {
-    SafetyFlag.VELOCITY_LIMIT: "velocity limit",
-    SafetyFlag.ACCELERATION_LIMIT: "acceleration limit",
-    SafetyFlag.FORCE_LIMIT: "force limit",
-    SafetyFlag.WORKSPACE: "workspace",
-    SafetyFlag.ESTOP: "E-STOP",
-    SafetyFlag.NONFINITE: "non-finite input",
-    SafetyFlag.SOURCE_FALLBACK: "source fallback",
-    SafetyFlag.PASSIVITY: "passivity",
-    SafetyFlag.ROBOT_FAULT: "robot fault",
-    SafetyFlag.LOG_FAULT: "log fault",
-    SafetyFlag.PARAMETER_INVALID: "parameter invalid",
-    SafetyFlag.DEPTH_LIMIT: "depth limit",
-}
+SAFETY_TEXT: Final[Mapping[SafetyFlag, str]] = SAFETY_WORDS
 """What the console calls each safety flag (every flag but NONE must have one)."""
 
 

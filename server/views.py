@@ -41,7 +41,9 @@ def latest_attempts(trials: list[Trial]) -> dict[int, Trial]:
 
 def counts(trial: Trial) -> bool:
     """Whether an attempt fills its slot: completed, valid and it reached the target."""
-    return trial.status is TrialStatus.COMPLETED and not trial.invalid and not trial.incomplete_reason
+    return (
+        trial.status is TrialStatus.COMPLETED and not trial.invalid and not trial.incomplete_reason
+    )
 
 
 def queue_order(trials: list[Trial], rule: RequeueRule) -> list[Trial]:

@@ -268,7 +268,8 @@ def test_arming_sends_the_active_registered_model(serve_process: Callable[..., A
     )
     assert made.status_code in (200, 201), made.text
     model = made.json()
-    client.post(f"/api/models/{model['id']}/activate").raise_for_status()
+    gate = {"reason": "a random net: the arm path is what is tested"}
+    client.post(f"/api/models/{model['id']}/activate", json=gate).raise_for_status()
     session = start_session(client, ["C1"], repetitions=2)
     first, second = (t["id"] for t in session["trials"])
 

@@ -77,8 +77,12 @@ def test_a_model_file_by_path(dbsession: Session, tmp_path: Path) -> None:
         dbsession, trial(library()["C1"].to_dict(), "C1"), TrialArm(model=str(path)), tmp_path
     )
     assert order.model == ModelChoice(
-        path=path.resolve(), sha256=hashlib.sha256(model_bytes(8)).hexdigest(), model_id=None
+        path=path.resolve(),
+        sha256=hashlib.sha256(model_bytes(8)).hexdigest(),
+        model_id=None,
+        name="m.phm",
     )
+    assert order.source_text == f"model m.phm sha256:{order.model.sha256[:12]}"
     with pytest.raises(InputError, match="^model: a model file needs source 'model'"):
         arm_order(
             dbsession,

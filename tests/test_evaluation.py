@@ -162,7 +162,7 @@ def test_evaluation_json_layout_and_per_condition_numbers() -> None:
     trials = loop_trials(RulesSource(3, RATE))
     ev = evaluate(trials, recorded_labeller, source="recorded")
     out = ev.to_json()
-    assert out.keys() == {"raw", "processed", "delay_ms"}
+    assert out.keys() == {"raw", "processed", "delay_ms", "false_transitions"}
     assert out["raw"].keys() == {"overall", "by_condition"}
     assert out["processed"]["by_condition"].keys() == {"C1", "C2", "C3"}
     assert out["delay_ms"].keys() == {"driving", "contact"}
@@ -172,3 +172,13 @@ def test_evaluation_json_layout_and_per_condition_numbers() -> None:
     want = classification_metrics(t.labels[part], t.records["raw_label"][part])
     assert out["raw"]["by_condition"]["C2"] == want.to_dict()
     assert 0.0 <= out["processed"]["overall"]["accuracy"] <= 1.0
+
+
+def test_false_transitions_count_changes_to_a_wrong_class() -> None:
+    from analysis.evaluation import false_transitions
+
+    truth = np.array([0, 0, 0, 1, 1, 1, 2, 2, 2, -1])
+    good = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, 0])  # late, never wrong at a change
+    bad = np.array([0, 2, 0, 1, 0, 1, 2, 1, 2, 2])  # phantom Contact, flicker back to Idle...
+    assert false_transitions(truth, good) == 0
+    assert false_transitions(truth, bad) == 3

@@ -75,7 +75,15 @@ def test_upload_list_activate(client: Any) -> None:
     listed = client.get("/api/models", headers=AUTH).json()
     assert listed["count"] == 2 and listed["active_id"] is None
     for target in (a.json()["id"], b.json()["id"]):
-        assert client.post(f"/api/models/{target}/activate", headers=AUTH).json()["active"]
+        # The gate: no recording held out to evaluate on, so only with the operator's reason.
+        refused = client.post(f"/api/models/{target}/activate", headers=AUTH)
+        assert refused.status_code == 409, refused.text
+        assert "could not be evaluated: the database" in refused.json()["detail"]
+        assert client.get("/api/models", headers=AUTH).json()["active_id"] != target
+        body = {"reason": "bench test"}
+        done = client.post(f"/api/models/{target}/activate", headers=AUTH, json=body).json()
+        assert done["active"] and done["activation_reason"] == "bench test"
+        assert done["evaluation"]["passed"] is False
         now = client.get("/api/models", headers=AUTH).json()
         assert now["active_id"] == target
         assert sum(m["active"] for m in now["data"]) == 1  # never two active

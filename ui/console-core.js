@@ -294,11 +294,13 @@ export function setAttr(el, name, value) {
 
 let toastBox = null;
 
+const ERROR_TOAST_MS = 12000;
+
 /**
- * A message in the corner: kind ok | info | error. Errors stay until dismissed (they are never
- * swallowed); others fade after a few seconds.
+ * A message in the corner: kind ok | info | error. Others fade after a few seconds, errors
+ * after ERROR_TOAST_MS (the Events panel keeps them; × dismisses earlier).
  */
-export function toast(kind, text, { sticky = kind === "error", timeoutMs = 4000 } = {}) {
+export function toast(kind, text, { sticky = false, timeoutMs = kind === "error" ? ERROR_TOAST_MS : 4000 } = {}) {
   if (!toastBox) toastBox = document.getElementById("toasts");
   const close = h("button.toast-close", { type: "button", title: "Dismiss", "aria-label": "Dismiss" }, "×");
   const item = h(`div.toast.toast-${kind}`, { role: kind === "error" ? "alert" : "status" },
@@ -522,4 +524,19 @@ export async function resetEstop() {
 export function go(hash) {
   if (location.hash === hash) window.dispatchEvent(new HashChangeEvent("hashchange"));
   else location.hash = hash;
+}
+
+// A trial's subtask source in words: "oracle" is the simulation's ground truth.
+export function sourceText(source) {
+  if (!source) return "not armed yet";
+  if (source === "oracle") return "simulation ground truth";
+  if (source === "rules") return "rules";
+  return source;
+}
+
+// 2 -> "2nd", 3 -> "3rd", 11 -> "11th", 22 -> "22nd".
+export function ordinal(n) {
+  const teen = n % 100 >= 11 && n % 100 <= 13;
+  const suffix = teen ? "th" : { 1: "st", 2: "nd", 3: "rd" }[n % 10] || "th";
+  return `${n}${suffix}`;
 }

@@ -7,7 +7,7 @@ import { api, bytes, dateTime, h, setText, showError, toast } from "./console-co
 const FORMATS = [
   ["sqlite", "SQLite database", "One file with every table; opens with sqlite3, DB Browser, Python, R."],
   ["csv", "CSV tables (zip)", "One CSV file per table, samples included; for spreadsheets and scripts."],
-  ["parquet", "Parquet tables (zip)", "Columnar files for pandas, polars, R arrow; smallest and fastest."],
+  ["parquet", "Parquet tables (zip)", "Columnar files for pandas, polars, R arrow; typed columns, fast to load."],
 ];
 
 export function mount(root) {
@@ -94,7 +94,8 @@ export function mount(root) {
       const digest = response.headers.get("repr-digest");
       setText(status, "");
       last.replaceChildren(h("p", { id: "ex-done" }, "Saved ", h("code", name), ` (${bytes(received)})${chosenScope.checked ? ` for session${ids.length > 1 ? "s" : ""} ${ids.join(", ")}` : ", everything"}.`),
-        digest ? h("p.muted.small", `Digest ${digest}`) : null);
+        // replaceChildren would print a null child as the text "null": zips have no digest.
+        ...(digest ? [h("p.muted.small", { id: "ex-digest" }, `Digest ${digest}`)] : []));
       toast("ok", `Export saved: ${name}.`);
     } catch (err) {
       if (err.name === "AbortError") setText(status, "Download cancelled.");

@@ -34,6 +34,16 @@ export function metricsText(metrics) {
   return parts.join(" · ");
 }
 
+// The model gate's evaluation on held-out recordings, in one line.
+function gateText(m) {
+  const e = m.evaluation;
+  if (!e) return "Gate: not evaluated yet (activating evaluates it)";
+  if (e.problem) return `Gate: not evaluated (${e.problem})${m.activation_reason ? ` · activated anyway: ${m.activation_reason}` : ""}`;
+  const classes = Object.entries(e.per_class).map(([k, v]) => `${k} ${num(v * 100, 0)}%`).join(", ");
+  const delay = ["driving", "contact"].map((k) => `${k} ${e.delay_ms[k].median === null ? "missed" : `${num(e.delay_ms[k].median, 0)} ms`}`).join(", ");
+  return `Gate ${e.passed ? "passed" : "BELOW FLOOR"} (${num(e.floor * 100, 0)}%): ${classes}; delay ${delay}; ${e.false_transitions} false transitions on ${e.n_trials} held-out trials${m.activation_reason ? ` · activated anyway: ${m.activation_reason}` : ""}`;
+}
+
 export function mount(root) {
   const body = h("div", { id: "models-body" }, h("p.muted", "Loading…"));
   const reload = h("button", { type: "button", id: "models-reload" }, "Reload");
@@ -107,13 +117,36 @@ export function mount(root) {
         });
         if (!answer.ok) return;
         const what = `Activating model ${m.name}`;
-        const done = await act(what, () => api("POST", `/models/${m.id}/activate`, undefined, { what }), { button: activate, done: `Model ${m.name} is now active.` });
-        if (done !== undefined) load();
+        let done;
+        try {
+          done = await api("POST", `/models/${m.id}/activate`, undefined, { what });
+        } catch (err) {
+          if (err.status !== 409) {
+            showError(err);
+            return;
+          }
+          // Below the gate's floor (or nothing held out to evaluate on): only with a reason.
+          const again = await ask({
+            title: `Model ${m.name} is below the gate`,
+            body: `${err.detail}`,
+            confirm: "Activate anyway",
+            danger: true,
+            input: { label: "Reason (recorded with the model)", value: "", required: true },
+          });
+          if (!again.ok) {
+            load();
+            return;
+          }
+          done = await act(what, () => api("POST", `/models/${m.id}/activate`, { reason: again.value }, { what }), { button: activate });
+          if (done === undefined) return;
+        }
+        toast("ok", `Model ${m.name} is now active.`);
+        load();
       });
       return h("tr", { class: m.active ? "selected" : "", dataset: { id: m.id } },
         h("td", h("strong", m.name || `model ${m.id}`), m.notes ? h("div.muted.small", m.notes) : null),
         h("td", m.active ? h("span.badge", { dataset: { tone: "ok" } }, "active") : ""),
-        h("td", summary || h("span.muted", "no metrics")),
+        h("td", summary || h("span.muted", "no metrics"), h("div.small.gate", { dataset: { id: m.id } }, gateText(m))),
         h("td.code", m.sha256 ? m.sha256.slice(0, 12) : "–"),
         h("td.num", bytes(m.n_bytes)),
         h("td", dateTime(m.created_at)),

@@ -34,6 +34,9 @@ export function mount(root) {
   const policy = h("select", { id: "pr-policy" }, Object.entries(POLICIES).map(([v, text]) => h("option", { value: v }, text)));
   const seed = h("input", { id: "pr-seed", type: "number", min: 0, max: Number.MAX_SAFE_INTEGER, step: 1, placeholder: "drawn by the server" });
   const depth = h("input", { id: "pr-depth", type: "number", min: 0.5, max: 50, step: 0.1, value: "5.0" });
+  const requeue = h("select", { id: "pr-requeue", title: "Where a slot without a valid attempt (aborted, faulted, ended early, marked invalid) runs again" },
+    h("option", { value: "next" }, "Re-run a failed slot next (default)"),
+    h("option", { value: "end" }, "Re-run failed slots at the end"));
   const randomSeed = h("button", { type: "button", title: "A random seed now" }, "Random");
   const chosen = h("p.chosen.muted", { id: "pr-chosen" });
   const lockNote = h("p.note", { hidden: true }, "Locked: a session uses this protocol, so its design cannot change. Create a new protocol for another design.");
@@ -65,7 +68,8 @@ export function mount(root) {
       chosen),
     h("div.row",
       h("label.field.grow", h("span", "Order policy"), policy),
-      h("label.field", h("span", "Seed"), h("div.inline", seed, randomSeed))),
+      h("label.field", h("span", "Seed"), h("div.inline", seed, randomSeed)),
+      h("label.field", h("span", "Failed slots"), requeue)),
     error,
     h("div.form-buttons", newButton, save),
     h("div.preview-box",
@@ -130,6 +134,7 @@ export function mount(root) {
     description.value = p && p.description ? p.description : "";
     reps.value = p ? p.repetitions : 4;
     policy.value = p ? p.order_policy : "shared";
+    requeue.value = p ? p.requeue : "next";
     seed.value = p ? p.seed : "";
     depth.value = p ? (p.target_depth_m * 1e3).toFixed(1) : "5.0";
     selection = p ? p.conditions.map((c) => c.name) : [];
@@ -184,6 +189,7 @@ export function mount(root) {
         conditions: [...selection],
         repetitions: r,
         order_policy: policy.value,
+        requeue: requeue.value,
         target_depth_m: Math.round(d * 100) / 1e5,
       });
       if (seed.value !== "") {
@@ -220,18 +226,22 @@ export function mount(root) {
       return;
     }
     const code = previewCode.value.trim();
-    if (!code && NEEDS_CODE.has(editing.order_policy)) {
-      previewOut.replaceChildren(h("p.form-error", `The ${editing.order_policy} policy depends on the participant: give a participant code.`));
+    // The policy selected now, saved or not: the preview is what Save would give.
+    const chosenPolicy = policy.value;
+    if (!code && NEEDS_CODE.has(chosenPolicy)) {
+      previewOut.replaceChildren(h("p.form-error", `The ${chosenPolicy} policy depends on the participant: give a participant code.`));
       previewCode.focus();
       return;
     }
-    const query = code ? `?participant_code=${encodeURIComponent(code)}` : "";
+    const params = new URLSearchParams({ order_policy: chosenPolicy });
+    if (code) params.set("participant_code", code);
+    const query = `?${params}`;
     const what = `Previewing the order of ${editing.name}`;
     const preview = await act(what, () => api("GET", `/protocols/${editing.id}/preview${query}`, undefined, { what }), { button: previewButton });
     if (!preview) return;
     previewOut.replaceChildren(
       h("ol.order", { id: "pr-order" }, preview.conditions_by_slot.map((c) => h("li", h("span.chip", c)))),
-      h("p.muted.small", `Policy ${preview.provenance.policy}, seed ${preview.provenance.seed}${preview.provenance.latin_square_row !== undefined && preview.provenance.latin_square_row !== null ? `, Latin-square row ${preview.provenance.latin_square_row}` : ""}${preview.participant_code ? `, participant ${preview.participant_code}` : ""}. Nothing is stored.`));
+      h("p.muted.small", `Policy ${preview.provenance.policy}, seed ${preview.provenance.seed}${preview.provenance.latin_square_row !== undefined && preview.provenance.latin_square_row !== null ? `, Latin-square row ${preview.provenance.latin_square_row}` : ""}${preview.participant_code ? `, participant ${preview.participant_code}` : ""}. ${chosenPolicy !== editing.order_policy ? " Not saved yet: Save changes to keep this policy." : ""} Nothing is stored.`));
   });
 
   load();

@@ -3,7 +3,7 @@
 // onsets as markers. Drag a marker (or type the time) to correct an onset: saved as a manual
 // label. Below, the paper's metrics from the onsets that count.
 
-import { act, api, dateTime, go, h, num, setText, showError, subtaskName, toast } from "./console-core.js";
+import { act, api, dateTime, go, h, num, ordinal, setText, showError, sourceText, subtaskName, toast } from "./console-core.js";
 import { MARKER_COLORS, SIGNAL_COLORS, TracePlot } from "./console-plot.js";
 import { PHASE, SUBTASKS, SUBTASK_UNKNOWN } from "./generated/wire.js";
 
@@ -211,8 +211,10 @@ class ReviewPage {
     setText(this.title, `Trial ${trial.slot + 1} · ${trial.condition_name}${trial.attempt > 1 ? ` · attempt ${trial.attempt}` : ""}`);
     setText(this.facts, [
       this.session ? `participant ${this.session.participant_code}, session #${this.session.id}` : `session #${trial.session_id}`,
-      trial.status, trial.invalid ? `invalid (${trial.invalid_reason})` : null,
-      `${trial.n_samples} samples${samples.stride > 1 ? ` (every ${samples.stride}th shown)` : ""}`,
+      trial.status, trial.incomplete_reason ? `INCOMPLETE: ${trial.incomplete_reason}` : null,
+      `source: ${sourceText(trial.subtask_source)}`,
+      trial.invalid ? `invalid (${trial.invalid_reason})` : null,
+      `${trial.n_samples} samples${samples.stride > 1 ? ` (every ${ordinal(samples.stride)} shown)` : ""}`,
       trial.n_gaps ? `${trial.n_gaps} gaps` : null, trial.simulated ? "simulated" : null,
       trial.started_at ? dateTime(trial.started_at) : null, `id ${trial.id}`,
     ].filter(Boolean).join(" · "));
@@ -332,7 +334,9 @@ class ReviewPage {
       if (!this.trial || this.trial.id !== trialId) return;
       this.metricsBody.replaceChildren(...METRICS.map(([key, label, unit, k, digits]) => h("tr", { dataset: { key } },
         h("th", label), h("td.num", num(m.metrics[key] * k, digits)), h("td.unit", unit))));
-      setText(this.metricsNote, `Onsets used: Driving ${m.sources.driving}, Contact ${m.sources.contact}; Contact ends at the target (${num(m.onsets.target - this.t0, 3)} s).`);
+      const excluded = m.excluded_reason ? ` Excluded from analysis: ${m.excluded_reason}.` : "";
+      const incomplete = m.complete ? "" : `Incomplete trial (${m.incomplete_reason}): `;
+      setText(this.metricsNote, `${incomplete}Onsets used: Driving ${m.sources.driving}, Contact ${m.sources.contact}; Contact ends at the target (${num(m.onsets.target - this.t0, 3)} s).${excluded}`);
     } catch (err) {
       // Not computable (no labels, never reached the target): the reason, in place.
       this.metricsBody.replaceChildren(h("tr", h("td.empty", { colSpan: 3 }, err.message)));

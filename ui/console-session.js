@@ -3,10 +3,10 @@
 // trial now (phase, subtask, depth, timer) and a mirror of the participant's prompt page.
 
 import {
-  act, api, ask, clock, dateTime, go, h, num, PHASE_TEXT, setAttr, setText, showError, subtaskName, toast,
+  act, api, ask, clock, dateTime, go, h, num, PHASE_TEXT, setAttr, setText, showError, sourceText, subtaskName, toast,
 } from "./console-core.js";
 import {
-  CONTROLLER_PROCESS, EVENT_KIND, FINISHED_TRIAL, MESSAGE, PHASE, PHASES, TRIAL_STATUS, UNFINISHED_TRIAL,
+  CONTROLLER_PROCESS, EVENT_KIND, FINISHED_TRIAL, MESSAGE, PHASE, PHASES, SAFETY_FLAGS, TRIAL_STATUS, UNFINISHED_TRIAL,
 } from "./generated/wire.js";
 
 const ARM_CONFIRM_MS = 5000;
@@ -19,6 +19,11 @@ const PHASE_TONE = {
   none: "idle", homing: "warn", armed: "go", driving: "live", contact: "live", target: "retract",
   retracted: "ok", done: "ok", aborted: "idle", faulted: "danger",
 };
+
+/** 0-based slots as the operator reads them: "slot 5", "slots 2, 5". */
+export function slotList(slots) {
+  return `${slots.length === 1 ? "slot" : "slots"} ${slots.map((s) => s + 1).join(", ")}`;
+}
 
 export function mount(root, params) {
   const page = new SessionPage(root, params);
@@ -146,8 +151,10 @@ class SessionPage {
   // ------------------------------------------------------------------ the runner
 
   show(detail) {
+    const fresh = !this.view || !this.detail || this.detail.id !== detail.id;
     this.detail = detail;
     if (!this.view) this.build();
+    if (fresh) this.loadLog(detail.id);
     if (!this.selectedId || !this.trial(this.selectedId)) {
       const active = detail.trials.find((t) => ACTIVE.has(t.status));
       this.selectedId = active ? active.id : detail.next_trial_id || (detail.trials[0] && detail.trials[0].id);
@@ -176,10 +183,8 @@ class SessionPage {
     v.fill = h("div.depth-fill");
     v.depthText = h("span.depth-text", { id: "now-depth" }, "–");
     v.timer = h("span.timer", { id: "now-timer" }, "–:––.–");
-    v.source = h("select", { id: "arm-source", title: "Subtask source for the next trial" },
-      h("option", { value: "" }, "Source: default"),
-      h("option", { value: "oracle" }, "Source: oracle (sim truth)"),
-      h("option", { value: "rules" }, "Source: rules"));
+    v.source = h("select", { id: "arm-source", title: "Subtask source for the next trial" });
+    v.source.addEventListener("focus", () => this.loadSources());
 
     v.mirror = h("div.mirror", { id: "mirror", dataset: { screen: "waiting" } },
       h("div.mirror-title", { id: "mirror-title" }, ""),
@@ -187,6 +192,9 @@ class SessionPage {
       h("div.mirror-detail", { id: "mirror-detail" }, ""),
       h("div.mirror-trial", { id: "mirror-trial" }, ""));
 
+    v.mirrorTitle = h("strong", { id: "mirror-head" }, "Participant sees");
+    v.mirrorWarn = h("p.mirror-warn", { id: "mirror-warn", hidden: true, role: "alert" },
+      "No prompt page is open: the participant sees nothing. Open /prompt on the participant's screen.");
     v.arm = h("button.primary.big", { type: "button", id: "arm", title: "Arm the next trial (A, then A or Enter)" }, "Arm next");
     v.end = h("button.big", { type: "button", id: "end", title: "End the running trial now (E)" }, "End ", h("kbd", "E"));
     v.abort = h("button.danger.big", { type: "button", id: "abort", title: "Abort the trial (X)" }, "Abort ", h("kbd", "X"));
@@ -219,7 +227,7 @@ class SessionPage {
                 h("div", h("span.label", "Subtask"), v.subtask),
                 h("div", h("span.label", "Trial time"), v.timer)),
               h("div.depth", h("div.depth-bar", v.fill), v.depthText)),
-            h("section.card.mirror-card", h("div.card-title", h("strong", "Participant sees"), h("a.small", { href: "/prompt", target: "_blank", rel: "noopener" }, "open ↗")), v.mirror)),
+            h("section.card.mirror-card", h("div.card-title", v.mirrorTitle, h("a.small", { href: "/prompt", target: "_blank", rel: "noopener" }, "open ↗")), v.mirrorWarn, v.mirror)),
           h("section.card.actions",
             h("div.action-row", v.arm, v.end, v.abort, v.confirmLine, v.source)),
           h("div.lower-row",
@@ -244,10 +252,35 @@ class SessionPage {
     this.view = v;
   }
 
+  /** The source menu: the default in words (the active model, else the simulation's ground
+   * truth), the active model by name, rules, and ground truth only on a simulated station. */
+  async loadSources() {
+    const v = this.view;
+    const d = this.detail;
+    if (!v || !d) return;
+    let model = null;
+    try {
+      const models = await api("GET", "/models", undefined, { what: "Loading the models" });
+      model = (models.data || []).find((m) => m.active) || null;
+    } catch (err) {
+      if (err.status !== 404) showError(err);
+    }
+    this.activeModel = model;
+    const modelText = model ? `model ${model.name} sha256:${model.sha256.slice(0, 12)}` : null;
+    const options = [["", `Source: default (${modelText || (d.simulated ? "simulation ground truth" : "none: choose one")})`]];
+    if (model) options.push(["model", `Source: ${modelText}`]);
+    if (d.simulated) options.push(["oracle", "Source: simulation ground truth"]);
+    options.push(["rules", "Source: rules"]);
+    const chosen = v.source.value;
+    v.source.replaceChildren(...options.map(([value, text]) => h("option", { value }, text)));
+    v.source.value = options.some(([value]) => value === chosen) ? chosen : "";
+  }
+
   render() {
     const d = this.detail;
     const v = this.view;
     if (!d || !v) return;
+    if (!v.source.options.length) this.loadSources();
     setText(v.summary, `#${d.id} · ${d.participant_code} · ${d.protocol_name} · ${d.status} · ${d.n_completed} of ${d.n_slots} done${d.simulated ? " · simulated" : ""}`);
     setAttr(v.summary, "title", `Session ${d.id}: participant ${d.participant_code}, protocol ${d.protocol_name}, ${d.status}`);
     v.startSession.hidden = d.status !== "planned";
@@ -299,6 +332,9 @@ class SessionPage {
     }
     setText(v.selTitle, `Trial ${t.slot + 1} · ${t.condition_name}${t.attempt > 1 ? ` · attempt ${t.attempt}` : ""}`);
     const facts = [t.status, t.n_samples ? `${t.n_samples} samples` : null, t.n_gaps ? `${t.n_gaps} gaps` : null,
+      t.subtask_source ? `source: ${sourceText(t.subtask_source)}` : null,
+      t.incomplete_reason ? `incomplete (${t.incomplete_reason})` : null,
+      t.run_index ? `run ${t.run_index}` : null,
       t.invalid ? `invalid (${t.invalid_reason})` : null, t.latest ? null : "superseded by a newer attempt",
       t.started_at ? `armed ${dateTime(t.started_at)}` : null].filter(Boolean);
     setText(v.selFacts, facts.join(" · "));
@@ -338,12 +374,16 @@ class SessionPage {
     if (trial) {
       word = (PHASE_TEXT[lv.phase] || trial.status).toUpperCase();
       toneName = PHASE_TONE[lv.phase] || "live";
-      line = `Trial ${trial.slot + 1} of ${d.n_slots} · ${trial.condition_name}${trial.attempt > 1 ? ` · attempt ${trial.attempt}` : ""} · ${trial.status}`;
+      line = `Trial ${trial.slot + 1} of ${d.n_slots} · ${trial.condition_name}${trial.attempt > 1 ? ` · attempt ${trial.attempt}` : ""} · ${trial.status} · source: ${sourceText(trial.subtask_source)}`;
+      // The controller's hard depth limit (target + margin) held the drill: say so in words.
+      if ((lv.safety_flags || 0) & SAFETY_FLAGS.DEPTH_LIMIT) line += " · DEPTH LIMIT: the drill was stopped at the target + margin";
     } else if (d.status === "running") {
       const next = this.trial(d.next_trial_id);
-      word = next ? "READY" : d.n_completed >= d.n_slots ? "ALL DONE" : "NOTHING PENDING";
-      toneName = next ? "idle" : "ok";
-      line = next ? `Next: trial ${next.slot + 1} of ${d.n_slots} · ${next.condition_name}. Arm it when the participant is ready.` : "Redo a trial, or complete the session.";
+      const missing = d.missing_slots || [];
+      word = next ? "READY" : missing.length ? "SLOTS MISSING" : "ALL DONE";
+      toneName = next ? "idle" : missing.length ? "warn" : "ok";
+      line = next ? `Next: trial ${next.slot + 1} of ${d.n_slots} · ${next.condition_name}${next.attempt > 1 ? ` · attempt ${next.attempt}` : ""}. Arm it when the participant is ready.`
+        : missing.length ? `No valid trial yet for ${slotList(missing)}: redo it, or complete the session anyway.` : "Every slot has a valid trial: complete the session.";
     } else {
       word = d.status.toUpperCase();
       toneName = d.status === "paused" ? "warn" : d.status === "completed" ? "ok" : "idle";
@@ -363,6 +403,9 @@ class SessionPage {
     setText(v.depthText, target ? `${num(depth * 1e3, 1)} of ${num(target * 1e3, 1)} mm` : "–");
     setText(v.timer, trial ? clock(lv.trial_elapsed_s) : "–:––.–");
     if (snap.prompt) this.renderMirror(snap.prompt);
+    const noPrompt = snap.prompt_clients === 0;
+    v.mirrorWarn.hidden = !noPrompt;
+    setText(v.mirrorTitle, noPrompt ? "The prompt page would show" : "Participant sees");
   }
 
   renderMirror(p) {
@@ -381,10 +424,27 @@ class SessionPage {
     setText(m.querySelector(".mirror-trial"), p.trial && p.trial.number ? `Trial ${p.trial.number} of ${p.trial.of}` : "");
   }
 
-  addLog(text, toneName = "") {
+  /** The Events panel from the session's stored events (after a reload it is not empty). */
+  async loadLog(sessionId) {
+    let events;
+    try {
+      events = await api("GET", `/sessions/${sessionId}/events?limit=10000`, undefined, { what: "Loading the session's events" });
+    } catch (err) {
+      showError(err);
+      return;
+    }
+    if (!this.view || !this.detail || this.detail.id !== sessionId) return;
+    this.view.log.replaceChildren();
+    for (const e of events.data.slice(-LOG_LINES)) {
+      const tone = e.kind === EVENT_KIND.SAFETY || e.kind === EVENT_KIND.FAULT ? "danger" : "";
+      this.addLog(`${e.kind}: ${e.text || ""}`, tone, new Date(e.wall_time));
+    }
+  }
+
+  addLog(text, toneName = "", at = new Date()) {
     const v = this.view;
     if (!v) return;
-    const time = new Date().toLocaleTimeString();
+    const time = at.toLocaleTimeString();
     v.log.prepend(h("li", { dataset: { tone: toneName } }, h("time", time), " ", text));
     while (v.log.children.length > LOG_LINES) v.log.lastElementChild.remove();
   }
@@ -538,6 +598,15 @@ class SessionPage {
     const d = this.detail;
     const next = this.trial(d.next_trial_id);
     if (!next) return;
+    if (this.snapshot && this.snapshot.prompt_clients === 0) {
+      const answer = await ask({
+        title: "No prompt page is open",
+        body: "The participant would see no START and no RETRACT. Open /prompt on the participant's screen first, or arm anyway.",
+        confirm: "Arm anyway",
+        danger: true,
+      });
+      if (!answer.ok || this.detail.next_trial_id !== next.id) return;
+    }
     const body = this.view.source.value ? { source: this.view.source.value } : undefined;
     const what = `Arming trial ${next.slot + 1} (${next.condition_name})`;
     this.arming = next.id;
@@ -663,10 +732,11 @@ class SessionPage {
     const d = this.detail;
     let body;
     if (action === "complete") {
-      const left = d.n_slots - d.n_completed;
+      const missing = d.missing_slots || [];
+      const left = missing.length;
       const answer = await ask({
         title: `Complete session ${d.id}?`,
-        body: left ? `${left} slot(s) have no valid trial yet; completing ends the session anyway.` : "Every slot has a valid trial.",
+        body: left ? `No valid trial yet for ${slotList(missing)}; completing ends the session anyway.` : "Every slot has a valid trial.",
         confirm: "Complete session",
         danger: left > 0,
       });

@@ -138,8 +138,11 @@ function updateHeader(snap) {
     trialText = `${trial.slot + 1}${of} ${trial.condition_name} · ${phase}${depth}`;
     trialTone = trial.status === TRIAL_STATUS.RUNNING ? "live" : "warn";
   } else if (sess) {
-    const done = sess.current_slot >= sess.n_slots;
-    trialText = `${sess.participant_code} · ${sess.n_completed}/${sess.n_slots} done · ${sess.status === "paused" ? "paused" : done ? "all done" : `next: ${sess.current_slot + 1}`}`;
+    // The same next slot and missing slots as the runner (SessionPublic.next_slot, missing_slots).
+    const missing = sess.missing_slots || [];
+    const next = sess.next_slot === null || sess.next_slot === undefined ? null : sess.next_slot + 1;
+    const where = next !== null ? `next: ${next}` : missing.length ? `missing: ${missing.map((s) => s + 1).join(", ")}` : "all done";
+    trialText = `${sess.participant_code} · ${sess.n_completed}/${sess.n_slots} done · ${sess.status === "paused" ? "paused" : where}`;
     trialTone = sess.status === "paused" ? "warn" : "idle";
   }
   setText($("trial-text"), trialText);

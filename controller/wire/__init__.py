@@ -26,7 +26,9 @@ from controller.wire.records import (
     EVENT_DTYPE,
     EVENT_TEXT_BYTES,
     PHASE,
+    REACHED_TARGET,
     RECORD_DTYPE,
+    SAFETY_WORDS,
     SCHEMA_VERSION,
     STOPPING_FLAGS,
     SURFACE_EVENT_CODE,
@@ -39,6 +41,7 @@ from controller.wire.records import (
     layout,
     phase_label,
     safety_words,
+    target_index,
 )
 from controller.wire.status import ControllerStatus
 
@@ -49,7 +52,9 @@ __all__ = [
     "EVENT_TEXT_BYTES",
     "MAX_MESSAGE_BYTES",
     "PHASE",
+    "REACHED_TARGET",
     "RECORD_DTYPE",
+    "SAFETY_WORDS",
     "SCHEMA_VERSION",
     "SOURCES",
     "STOPPING_FLAGS",
@@ -69,4 +74,5 @@ __all__ = [
     "parse_command",
     "phase_label",
     "safety_words",
+    "target_index",
 ]

@@ -159,6 +159,17 @@ class EventKind(IntEnum):
     INFO = 6  # text: anything worth keeping (model loaded, OS grants, ...)
 
 
+REACHED_TARGET: Final = (TrialPhase.TARGET, TrialPhase.RETRACTED)
+"""Phases a trial is in only after it reached the target depth (ABORTED and FAULTED are
+numerically above TARGET but say nothing of the depth: never compare phases with >=)."""
+
+
+def target_index(phase: np.ndarray) -> int | None:
+    """Index of the first record at the target depth (RETRACT shown), None if never."""
+    hit = np.flatnonzero(np.isin(phase, REACHED_TARGET))
+    return int(hit[0]) if hit.size else None
+
+
 SURFACE_EVENT_CODE: Final = 1000
 """`code` of the INFO event a trial gets once its workpiece surface is known (registered at
 arm, or found by the depth estimator's contact criterion); `value`: the surface X, m (robot
@@ -167,27 +178,28 @@ frame). Clear of the Fault codes other INFO events carry."""
 
 def safety_words(bits: int) -> str:
     """SafetyFlag bits as words for people ("e-stop, force limit"); "none" for 0."""
-    names = [_FLAG_WORDS.get(f, (f.name or "").lower()) for f in SafetyFlag if f and bits & f]
+    names = [SAFETY_WORDS.get(f, (f.name or "").lower()) for f in SafetyFlag if f and bits & f]
     unknown = bits & ~sum(int(f) for f in SafetyFlag)
     if unknown:
         names.append(f"unknown flag bits {unknown:#x}")
     return ", ".join(names) or "none"
 
 
-_FLAG_WORDS: Final = {
+SAFETY_WORDS: Final[dict[SafetyFlag, str]] = {
     SafetyFlag.VELOCITY_LIMIT: "velocity limit",
     SafetyFlag.ACCELERATION_LIMIT: "acceleration limit",
     SafetyFlag.FORCE_LIMIT: "force limit",
-    SafetyFlag.WORKSPACE: "workspace limit",
-    SafetyFlag.ESTOP: "e-stop",
-    SafetyFlag.NONFINITE: "invalid sensor value",
-    SafetyFlag.SOURCE_FALLBACK: "subtask source fallback",
-    SafetyFlag.PASSIVITY: "passivity warning",
+    SafetyFlag.WORKSPACE: "workspace",
+    SafetyFlag.ESTOP: "E-STOP",
+    SafetyFlag.NONFINITE: "non-finite input",
+    SafetyFlag.SOURCE_FALLBACK: "source fallback",
+    SafetyFlag.PASSIVITY: "passivity",
     SafetyFlag.ROBOT_FAULT: "robot fault",
-    SafetyFlag.LOG_FAULT: "trial log fault",
-    SafetyFlag.PARAMETER_INVALID: "invalid parameter",
+    SafetyFlag.LOG_FAULT: "log fault",
+    SafetyFlag.PARAMETER_INVALID: "parameter invalid",
     SafetyFlag.DEPTH_LIMIT: "depth limit",
 }
+"""What people read for each safety flag (the console's SAFETY_NAMES come from here)."""
 
 
 def empty_records(n: int) -> np.ndarray:

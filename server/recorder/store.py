@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from controller.errors import InputError
 from controller.subtask import CONTACT, DRIVING
-from controller.wire import PHASE
+from controller.wire import PHASE, target_index
 from server.models import (
     Event,
     EventKind,
@@ -206,6 +206,11 @@ class TrialStore:
             trial.status = status
             trial.ended_at = datetime.now(UTC)
             samples = load_samples(s, trial_id)
+            depth = samples["depth_m"][np.isfinite(samples["depth_m"])]
+            trial.max_depth_m = float(depth.max()) if depth.size else None
+            trial.incomplete_reason = incomplete_reason(
+                status, reason, samples["phase"], trial.max_depth_m, trial.target_depth_m
+            )
             if trial.surface_x_m is None:
                 contact = np.flatnonzero(samples["phase"] == PHASE.CONTACT)
                 if contact.size:
@@ -270,6 +275,24 @@ class TrialStore:
             self.events = fresh + self.events
             raise
         self.events_stored += len(fresh)
+
+
+def incomplete_reason(
+    status: TrialStatus,
+    reason: str,
+    phase: np.ndarray,
+    max_depth_m: float | None,
+    target_m: float,
+) -> str | None:
+    """Why a finished trial did not reach the target (aborted, faulted, ended early), in
+    words; None when it completed at the target."""
+    deepest = f"deepest {1000 * (max_depth_m or 0.0):.1f} of {1000 * target_m:.1f} mm"
+    if status is not TrialStatus.COMPLETED:
+        why = reason if reason.startswith(status.value) else f"{status.value}: {reason}"
+        return f"{why} ({deepest})"
+    if target_index(phase) is None:
+        return f"ended before the target depth ({deepest})"
+    return None
 
 
 def truth_onset(truth: np.ndarray, code: int) -> int | None:

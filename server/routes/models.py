@@ -5,7 +5,9 @@
                                             -> 201 ModelPublic
     GET    /api/models/{id}                 -> ModelPublic (metrics, header, active)
     GET    /api/models/{id}/file            -> the model file
-    POST   /api/models/{id}/activate        -> ModelPublic (arming now uses it)
+    POST   /api/models/{id}/activate        body {"reason"} optional -> ModelPublic (arming
+                                            now uses it); the gate evaluates it first: 409
+                                            below the floor unless a reason is given
     POST   /api/models/deactivate           -> ActiveModel: no active model (the simulation's
                                                truth or rules)
     DELETE /api/models/{id}                 -> 204 (refused while trials reference it)
@@ -21,10 +23,12 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
 from server import crud
-from server.deps import SessionDep
-from server.errors import TooLarge
+from server.deps import SessionDep, StationDep
+from server.errors import Conflict, TooLarge
+from server.journal import operator_event
+from server.model_gate import evaluate_model, verdict_text
 from server.registry import describe
-from server.schemas import ActiveModel, ModelPublic, ModelsPublic
+from server.schemas import ActiveModel, ModelActivate, ModelPublic, ModelsPublic
 
 router = APIRouter(prefix="/models", tags=["models"])
 
@@ -76,7 +80,28 @@ def model_file(model_id: int, db: SessionDep) -> Response:
 
 
 @router.post("/{model_id}/activate", response_model=ModelPublic)
-def activate_one(model_id: int, db: SessionDep) -> ModelPublic:
+def activate_one(
+    model_id: int, db: SessionDep, station: StationDep, body: ModelActivate | None = None
+) -> ModelPublic:
+    """The model gate first (server.model_gate): below the floor, or with nothing held out to
+    evaluate on, 409 unless the body gives the operator's reason (recorded with the model)."""
+    row = crud.get_model(db, model_id)
+    settings = station.settings
+    evaluation = evaluate_model(settings.database_url, row, floor=settings.model_floor)
+    row.evaluation = evaluation
+    reason = body.reason if body else None
+    if not evaluation["passed"] and not reason:
+        db.commit()  # the evaluation is kept: the console shows it with the refusal
+        raise Conflict(
+            f"model {row.name!r} is below the gate: {verdict_text(evaluation)}. "
+            "Activate it anyway only with a reason (recorded with the model)"
+        )
+    row.activation_reason = None if evaluation["passed"] else reason
+    operator_event(
+        db,
+        "activate model",
+        details={"model_id": row.id, "passed": evaluation["passed"], "reason": reason},
+    )
     return ModelPublic.model_validate(describe(crud.activate_model(db, model_id)))
 
 

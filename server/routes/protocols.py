@@ -25,7 +25,7 @@ from controller.errors import InputError
 from server.deps import SessionDep
 from server.errors import Conflict, NotFound
 from server.models import PROTOCOL_DESIGN_FIELDS, Protocol, StudySession, completed_participants
-from server.orders import make_order
+from server.orders import OrderPolicy, make_order
 from server.schemas import (
     ConditionSpec,
     OrderPreview,
@@ -113,6 +113,7 @@ def create_protocol(body: ProtocolCreate, db: SessionDep) -> ProtocolPublic:
         order_policy=body.order_policy,
         seed=secrets.randbelow(2**32) if body.seed is None else body.seed,
         target_depth_m=body.target_depth_m,
+        requeue=body.requeue,
     )
     db.add(protocol)
     db.commit()
@@ -161,13 +162,15 @@ def preview_order(
     db: SessionDep,
     participant_code: Annotated[str | None, Query(min_length=1, max_length=32)] = None,
     simulated: bool = False,
+    order_policy: OrderPolicy | None = None,
 ) -> OrderPreview:
+    """The order a session would get; `order_policy` previews a policy not saved yet."""
     protocol = _get(db, protocol_id)
     try:
         order = make_order(
             protocol.condition_names,
             protocol.repetitions,
-            protocol.order_policy,
+            order_policy or protocol.order_policy,
             protocol.seed,
             participant_code=participant_code,
             completed_participants=completed_participants(db, protocol.id, simulated=simulated),

@@ -23,16 +23,17 @@ for a trial that never reached the target, 422 for onsets out of order.
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Query
 from sqlalchemy import func, select
 
 from analysis.metrics import METRIC_UNITS, trial_metrics
+from analysis.trials import Onset, TrialMeta, evaluate_trial
 from controller.errors import InputError
 from controller.subtask import CONTACT, DRIVING, IDLE
-from controller.wire import RECORD_DTYPE, TrialPhase
+from controller.wire import RECORD_DTYPE, target_index
 from server.deps import SessionDep, TrialServiceDep
 from server.errors import Conflict
 from server.models import Event, SampleChunk, Subtask, Trial, TrialStatus, best_labels
@@ -199,13 +200,14 @@ def read_metrics(trial_id: int, db: SessionDep) -> TrialMetricsPublic:
             f"trial {trial_id} has no {' or '.join(missing)} onset label: set one in the "
             "trial review, or suggest auto labels"
         )
-    reached = np.flatnonzero(records["phase"] >= TrialPhase.TARGET)
-    if reached.size == 0:
+    reached = target_index(records["phase"])
+    if reached is None:
+        why = trial.incomplete_reason or trial.status.value
         raise Conflict(
-            f"trial {trial_id} never reached the target depth ({trial.status.value}): "
-            "the Contact metrics need the drilling to the target"
+            f"trial {trial_id} never reached the target depth ({why}): "
+            "the Contact metrics need the drilling to the target, and analysis excludes it"
         )
-    end = int(reached[0])
+    end = reached
     i_driving = onset_index(records, best[Subtask.DRIVING])
     i_contact = onset_index(records, best[Subtask.CONTACT])
     if not i_driving < i_contact < end:
@@ -231,4 +233,32 @@ def read_metrics(trial_id: int, db: SessionDep) -> TrialMetricsPublic:
         sources={k.value: v.source.value for k, v in best.items()},
         label_ids={k.value: v.id for k, v in best.items()},
         n_samples=end,
+        complete=trial.status is TrialStatus.COMPLETED and not trial.incomplete_reason,
+        incomplete_reason=trial.incomplete_reason
+        or (None if trial.status is TrialStatus.COMPLETED else trial.status.value),
+        excluded_reason=_exclusion(trial, records, best),
     )
+
+
+def _exclusion(trial: Trial, records: np.ndarray, best: dict[Subtask, Any]) -> str | None:
+    """Why analysis (analysis.trials, the library `phrilab analyze` uses) leaves the trial
+    out, superseding attempts aside; None when it counts."""
+    status = trial.status.value
+    why = trial.incomplete_reason or ""
+    meta = TrialMeta(
+        participant="",
+        session=trial.session_id,
+        condition=trial.condition_name,
+        slot=trial.slot + 1,
+        attempt=trial.attempt,
+        status=status,
+        trial_id=trial.id,
+        invalid=trial.invalid,
+        invalid_reason=trial.invalid_reason,
+        status_reason=why.removeprefix(f"{status}: ") or None,
+    )
+    onsets = {
+        k.value: Onset(seq=v.onset_seq, t_s=v.onset_t_s, source=v.source.value)
+        for k, v in best.items()
+    }
+    return evaluate_trial(meta, records, onsets).row["exclusion_reason"]
