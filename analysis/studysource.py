@@ -335,7 +335,11 @@ def trial_meta(
     condition = str(t["condition_name"])
     rep = order[: slot + 1].count(condition) if slot < len(order) else 0
     sha = t.get("model_sha256")
-    source = arm_sources.get(int(t["id"])) or _simulated_labels(t.get("notes"))
+    source = (
+        t.get("subtask_source")
+        or arm_sources.get(int(t["id"]))
+        or _simulated_labels(t.get("notes"))
+    )
     if source is None and sha:
         source = "model"
     return TrialMeta(

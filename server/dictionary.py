@@ -49,6 +49,7 @@ ENTITIES: Final[dict[str, dict[str, tuple[str, str]]]] = {
         "seed": ("", "seed of the order policy"),
         "target_depth_m": ("m", "drill depth at which RETRACT appears"),
         "locked": ("", "sessions use it, so its design can no longer change"),
+        "requeue": ("", "where a slot without a valid attempt runs again: next or end"),
         "created_at": _CREATED,
     },
     "models": {
@@ -62,6 +63,8 @@ ENTITIES: Final[dict[str, dict[str, tuple[str, str]]]] = {
         "active": ("", "the model new trials use"),
         "created_at": _CREATED,
         "activated_at": ("UTC", "when it was last made active"),
+        "evaluation": ("", "JSON: the model gate's evaluation on held-out recordings"),
+        "activation_reason": ("", "why it was activated below the gate's floor"),
     },
     "sessions": {
         "id": _ID,
@@ -93,7 +96,14 @@ ENTITIES: Final[dict[str, dict[str, tuple[str, str]]]] = {
         "ended_at": ("UTC", "when it ended"),
         "model_id": ("", "models.id of the classifier in the loop"),
         "model_sha256": ("", "SHA-256 of the classifier model in the loop"),
-        "surface_x_m": ("m", "workpiece surface position X at Contact onset (robot frame)"),
+        "surface_x_m": ("m", "workpiece surface position X (robot frame): registered, or found"),
+        "subtask_source": (
+            "",
+            "oracle (simulation ground truth), rules, or model NAME sha256:HASH",
+        ),
+        "run_index": ("", "order in which the session's attempts were armed (1 = first)"),
+        "max_depth_m": ("m", "deepest drill depth measured in the trial"),
+        "incomplete_reason": ("", "why it did not reach the target (aborted, faulted, early)"),
         "target_depth_m": ("m", "drill depth at which RETRACT appears"),
         "notes": ("", "free text (simulated: JSON of the simulation inputs)"),
         "invalid": ("", "marked invalid by the operator"),

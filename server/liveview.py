@@ -40,8 +40,9 @@ import numpy as np
 
 from controller.errors import InputError
 from controller.stream import StreamError, stream_name
+from controller.subtask import IDLE
 from controller.subtask import name as subtask_name
-from controller.wire import PHASE, EventKind, decode_text, phase_label
+from controller.wire import PHASE, EventKind, TrialPhase, decode_text, phase_label
 from server.follower import StreamFollower
 
 if TYPE_CHECKING:  # viser is imported by LiveView.start(), never at import time
@@ -58,6 +59,8 @@ MAX_BINS: Final = 500
 WINDOW_MIN_S: Final = 5
 WINDOW_MAX_S: Final = 30
 WINDOW_DEFAULT_S: Final = 10
+PLOT_ASPECT: Final = 3.6
+"""Width / height of each plot: all five and the panel fit a 1366x768 screen unscrolled."""
 UPDATE_HZ: Final = 25.0
 """Plot pushes per second (the issue asks for at least 20)."""
 EVENTS_SHOWN: Final = 6
@@ -541,6 +544,8 @@ class LiveView:
         # Feed state (the feed thread only).
         self._status: dict[str, Any] | None = None
         self._newest: np.void | None = None
+        self._t_origin_s = 0.0  # controller time of the newest trial's arm (0: none yet), s
+        self._origin_trial = 0
         self._events: deque[str] = deque(maxlen=EVENTS_SHOWN)
         self._plots: dict[str, Any] = {}
         self._gui_window: Any = None
@@ -573,7 +578,11 @@ class LiveView:
                 def request_share_url(self, verbose: bool = True) -> str | None:
                     return None  # a share link would open a public tunnel to the station
 
-            # viser prints a banner on stdout; the caller prints the URL instead.
+            # viser prints a banner on stdout; the caller prints the URL instead. Its websockets
+            # server logs "server listening on HOST:PORT" (read as the HTTP address) and a line
+            # per connection: warnings only.
+            for name in ("websockets", "websockets.server"):
+                logging.getLogger(name).setLevel(logging.WARNING)
             with contextlib.redirect_stdout(io.StringIO()):
                 server = _Server(host=self.host, port=self.port, label=self.label, verbose=False)
             self._server = server
@@ -723,12 +732,12 @@ class LiveView:
         for spec in PLOTS:
             self._plots[spec.key] = gui.add_uplot(
                 data=(x, *(y[:, 0] for _ in spec.channels)),
-                series=({"label": "t (s)"}, *spec.series),  # type: ignore[arg-type]
+                series=({"label": "t since arm (s)"}, *spec.series),  # type: ignore[arg-type]
                 title=spec.title,
                 scales={"x": {"time": False}, **spec.scales},
                 axes=spec.axes,  # type: ignore[arg-type]
                 legend={"show": True, "live": True},
-                aspect=2.2,
+                aspect=PLOT_ASPECT,
             )
         with gui.add_folder("Events", expand_by_default=False):
             self._events_md = gui.add_markdown("(none yet)")
@@ -818,6 +827,7 @@ class LiveView:
             self._buffer.clear()
             self._events.clear()
             self._newest = None
+            self._t_origin_s, self._origin_trial = 0.0, 0
             self._dirty = True
         reader = follower.reader
         new = 0
@@ -835,6 +845,7 @@ class LiveView:
                 self.records += new
                 target = float((self._status or {}).get("target_depth_m") or math.nan)
                 self._buffer.add(recs["t_s"], columns(recs, target))
+                self._follow_arm(recs)
                 self._newest = recs[-1]
                 self._follow_scene(recs)
             events = reader.read_events().records
@@ -851,11 +862,29 @@ class LiveView:
         self._online = follower.online
         self._update_panel(now, self._online, follower.reason)
 
+    def _follow_arm(self, recs: np.ndarray) -> None:
+        """A new trial in the records moves the plots' time origin to its arm (as Review)."""
+        ids = recs["trial_id"]
+        new = np.flatnonzero((ids != 0) & (ids != self._origin_trial))
+        if new.size:
+            trial = int(ids[new[-1]])
+            start = int(np.flatnonzero(ids == trial)[0])
+            self._origin_trial = trial
+            self._t_origin_s = float(recs["t_s"][start])
+            self._dirty = True
+
+    @property
+    def time_origin_s(self) -> float:
+        """Controller time the plots' x axis counts from (the newest trial's arm), s."""
+        return self._t_origin_s
+
     def _push_plots(self) -> None:
         assert self._server is not None
         x, y = self._buffer.window(self._window_s)
         if len(x) == 0:
             x, y = _no_data(self._window_s)
+        else:
+            x = x - self._t_origin_s
         with self._server.atomic():  # one client window gets all five plots
             for spec in PLOTS:
                 cols = [y[:, COLUMN[c]] for c in spec.channels]
@@ -871,7 +900,10 @@ class LiveView:
         if not abs(x - sc.x_m) < DRILL_STEP_M:  # each change is a render in every browser
             sc.x_m = x
             sc.drill.position = (x, 0.0, 0.0)
-        label = int(last["label"])
+        # No trial running (none yet, or it finished): the drill is idle, whatever the
+        # processor's last label was.
+        running = int(last["trial_id"]) != 0 and TrialPhase(int(last["phase"])).running
+        label = int(last["label"]) if running else IDLE
         if label != sc.label:
             sc.label = label
             sc.body.color = SUBTASK_RGB.get(label, UNKNOWN_RGB)

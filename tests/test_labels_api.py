@@ -304,7 +304,8 @@ def test_metrics_and_labels_refuse_what_cannot_be_computed(station: Station) -> 
     # Stopped before the target: labels work, the metrics say why they cannot.
     short = rec[rec["phase"] < TrialPhase.TARGET][: int(np.flatnonzero(rec["truth"] == 2)[0]) + 50]
     stopped = _new_trial(station, short)
-    refused(station.client.get(f"/api/trials/{stopped}/metrics"), 409, "onset label")
+    # Not reaching the target comes first: no label can make its metrics complete.
+    refused(station.client.get(f"/api/trials/{stopped}/metrics"), 409, "never reached the target")
     t_mid = float(short["t_s"][len(short) // 2])
     for subtask, onset_s in (("driving", t_mid), ("contact", t_mid + 0.02)):
         body = {"subtask": subtask, "onset_t_s": onset_s}

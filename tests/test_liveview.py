@@ -361,11 +361,15 @@ def test_plots_and_panel_follow_a_trial(tmp_path: Path, live: LiveView) -> None:
         live.set_paused(True)
         time.sleep(0.2)  # a tick already under way may still push once
         held = {spec.key: live.plot_data(spec.key) for spec in PLOTS}
+        origin = live.time_origin_s
         reader = StreamReader(stream_name(data), start="oldest")
         recs = reader.read().records
         reader.close()
     assert recs.dtype == RECORD_DTYPE and recs["seq"][0] == 0  # the whole run
-    x = held["forces"][0]
+    # The x axis is time since the trial's arm (as in Review): its first record's clock.
+    armed = recs[recs["trial_id"] == 7]
+    assert origin == armed["t_s"][0]
+    x = held["forces"][0] + origin
     assert len(x) > 100
     # Every bin but the newest (open while pushed) matches the records, binned by the oracle.
     want_x, want_y = oracle_window(recs["t_s"], columns(recs, 0.005), 30)
@@ -374,7 +378,7 @@ def test_plots_and_panel_follow_a_trial(tmp_path: Path, live: LiveView) -> None:
     np.testing.assert_allclose(x[:n], want_x[start : start + n], rtol=0, atol=1e-9)
     for spec in PLOTS:
         data_ = held[spec.key]
-        np.testing.assert_array_equal(data_[0], x)  # all five pushed in the same tick
+        np.testing.assert_array_equal(data_[0] + origin, x)  # all five pushed in one tick
         for j, ch in enumerate(spec.channels):
             np.testing.assert_array_equal(
                 data_[1 + j][:n], want_y[start : start + n, COLUMN[ch]], err_msg=ch

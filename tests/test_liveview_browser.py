@@ -38,6 +38,17 @@ _CHARTS_JS = """() => Object.values(window.__viserTestpoints?.uplots ?? {}).map(
 }))"""
 
 
+_BOTTOMS_JS = """() => [...document.querySelectorAll('.uplot')].map(
+    e => e.getBoundingClientRect().bottom)"""
+# Frames the page paints per second over 2 s (software rendering on a loaded machine).
+_FPS_JS = """() => new Promise(done => {
+    let n = 0; const t0 = performance.now();
+    const frame = () => { n++; if (performance.now() - t0 < 2000) requestAnimationFrame(frame);
+        else done(n * 1000 / (performance.now() - t0)); };
+    requestAnimationFrame(frame);
+})"""
+
+
 def charts(page: Any) -> dict[str, dict[str, Any]]:
     """The page's charts keyed by their first data series' label."""
     return {c["labels"][1]: c for c in page.evaluate(_CHARTS_JS)}
@@ -59,7 +70,7 @@ def test_live_view_in_chromium(tmp_path: Path) -> None:
     with LiveView(data, port=0) as live, sync_api.sync_playwright() as pw:
         browser = launch(pw)
         try:
-            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page = browser.new_page(viewport={"width": 1366, "height": 768})
             page.goto(live.url)
             page.wait_for_function(
                 "() => Object.keys(window.__viserTestpoints?.uplots ?? {}).length === 5",
@@ -68,6 +79,9 @@ def test_live_view_in_chromium(tmp_path: Path) -> None:
             wait_for(lambda: live.stats()["clients"] == 1, 10.0, "the page to connect")
             first = charts(page)
             assert set(first) == {spec.series[0]["label"] for spec in PLOTS}
+            # All five plots above the fold of a 1366x768 screen, none past it.
+            bottoms = page.evaluate(_BOTTOMS_JS)
+            assert len(bottoms) == 5 and max(bottoms) <= 768, bottoms
             page.get_by_text("Controller offline").wait_for(timeout=10_000)
             with controller_process(data, "--time-scale", "1"), ChannelClient(data) as client:
                 during, after, shot_a, shot_b, settled, body = _run_trial(page, live, client)
@@ -100,6 +114,9 @@ def _run_trial(page: Any, live: LiveView, client: ChannelClient) -> tuple[Any, .
     during = wait_for(
         lambda: (c := charts(page))["depth"]["max"][0] > 2.0 and c, 20.0, "page depth"
     )
+    fps = page.evaluate(_FPS_JS)
+    print(f"live view in chromium: {fps:.1f} frames/s while a trial runs")
+    assert fps > 0.5, fps  # docs/liveview.md says what to expect under software rendering
     time.sleep(0.5)
     after = charts(page)
     canvas = page.locator(".uplot canvas").first

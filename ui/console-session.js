@@ -355,7 +355,9 @@ class SessionPage {
     v.abort.disabled = !active;
     const sel = this.trial(this.selectedId);
     const sessionActive = d.status === "running" || d.status === "paused";
-    v.redo.disabled = !(sel && FINISHED.has(sel.status) && sel.latest && sessionActive);
+    // A slot without a valid attempt is re-queued by the server: Redo then takes that attempt.
+    const queued = sel && d.trials.some((t) => t.slot === sel.slot && t.attempt === sel.attempt + 1 && t.status === "pending");
+    v.redo.disabled = !(sel && FINISHED.has(sel.status) && (sel.latest || queued) && sessionActive);
     v.invalid.disabled = !(sel && !sel.invalid && sel.status !== "pending");
     v.review.disabled = !(sel && sel.n_samples > 0);
     v.note.disabled = !sel;
@@ -689,7 +691,7 @@ class SessionPage {
     if (!t || t.invalid) return;
     const answer = await ask({
       title: `Mark trial ${t.slot + 1} (${t.condition_name}) invalid?`,
-      body: "Its data is kept but not counted; the slot needs another valid attempt.",
+      body: "Its data is kept but not counted; a new attempt of its slot is queued (the protocol says where: next, or at the end).",
       confirm: "Mark invalid",
       danger: true,
       input: { label: "Reason", value: "", required: true, placeholder: "e.g. participant let go" },

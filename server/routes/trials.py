@@ -193,19 +193,19 @@ def trial_samples(
 def read_metrics(trial_id: int, db: SessionDep) -> TrialMetricsPublic:
     trial = find_trial(db, trial_id)
     records = recorded(db, trial)
-    best = best_labels(db, [trial_id])[trial_id]
-    missing = [s.value for s in (Subtask.DRIVING, Subtask.CONTACT) if s not in best]
-    if missing:
-        raise Conflict(
-            f"trial {trial_id} has no {' or '.join(missing)} onset label: set one in the "
-            "trial review, or suggest auto labels"
-        )
     reached = target_index(records["phase"])
     if reached is None:
         why = trial.incomplete_reason or trial.status.value
         raise Conflict(
             f"trial {trial_id} never reached the target depth ({why}): "
             "the Contact metrics need the drilling to the target, and analysis excludes it"
+        )
+    best = best_labels(db, [trial_id])[trial_id]
+    missing = [s.value for s in (Subtask.DRIVING, Subtask.CONTACT) if s not in best]
+    if missing:
+        raise Conflict(
+            f"trial {trial_id} has no {' or '.join(missing)} onset label: set one in the "
+            "trial review, or suggest auto labels"
         )
     end = reached
     i_driving = onset_index(records, best[Subtask.DRIVING])
