@@ -31,7 +31,7 @@ from controller.publisher import Publisher
 from controller.sources import OracleSource, RulesSource, SubtaskSource
 from controller.tare import Tare
 from controller.triallog import TrialLog
-from controller.wire import EventKind, SafetyFlag, TrialPhase
+from controller.wire import EventKind, SafetyFlag, TrialPhase, safety_words
 from controller.wire.commands import (
     AbortRequest,
     ArmRequest,
@@ -185,6 +185,12 @@ class CommandHandler:
     ) -> tuple[SubtaskSource, ModelInfo | None]:
         """A fresh subtask source for a trial, and what identifies its model."""
         if source == "oracle":
+            if self.cfg.robot != "sim":
+                # Ground truth exists only in the simulation: elsewhere it would steer blind.
+                raise CommandRefused(
+                    "source: 'oracle' is the simulation's ground truth and the robot "
+                    f"{self.cfg.robot!r} is not simulated: use 'rules' or a model"
+                )
             return OracleSource(1), None
         if source == "rules":
             return RulesSource(1, self.cfg.rate_hz), None
@@ -227,7 +233,7 @@ class CommandHandler:
             )
         latched = int(loop.safety.latched)
         if latched:
-            raise CommandRefused(f"safety stop latched ({SafetyFlag(latched)!r}): reset it first")
+            raise CommandRefused(f"safety stop latched ({safety_words(latched)}): reset it first")
         self.faults.check_ready()
         state = self.robot_state()
         if state is None:

@@ -36,6 +36,8 @@ class ModelChoice:
     """SHA-256 of the file, hex."""
     model_id: int
     """Its id in the registry."""
+    name: str = ""
+    """Its registry name."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,14 @@ class ArmOrder:
     source: str
     """The subtask source: oracle, rules or model."""
     model: ModelChoice | None
+
+    @property
+    def source_text(self) -> str:
+        """What the trial row records as its subtask source: `oracle`, `rules` or
+        `model NAME sha256:HASH12`."""
+        if self.model is None:
+            return self.source
+        return f"model {self.model.name} sha256:{self.model.sha256[:12]}"
 
     def fields(self) -> dict[str, Any]:
         """The arm command's fields."""
@@ -105,10 +115,12 @@ def registered_model(s: Session, body: TrialArm) -> ClassifierModel:
     )
 
 
-def arm_order(s: Session, trial: Trial, body: TrialArm, data_dir: Path) -> ArmOrder:
+def arm_order(
+    s: Session, trial: Trial, body: TrialArm, data_dir: Path, *, simulated: bool = True
+) -> ArmOrder:
     """The trial's arm command. The source: as given; else the registered model named (or the
-    registry's active one); else the simulation's ground truth (oracle). InputError naming the
-    field the request or the condition lacks."""
+    registry's active one); else the simulation's ground truth (oracle), which only a
+    `simulated` robot has. InputError naming the field the request or the condition lacks."""
     condition = trial.condition
     if condition.get("schedule") == "distance" and body.surface_x_m is None:
         raise InputError(
@@ -121,12 +133,23 @@ def arm_order(s: Session, trial: Trial, body: TrialArm, data_dir: Path) -> ArmOr
     elif body.source in (None, "model"):
         registered = active_model(s)
     source = body.source or ("model" if registered is not None else "oracle")
+    if source == "oracle" and not simulated:
+        raise InputError(
+            "source: the simulation ground truth (oracle) exists only with the simulated robot"
+            + (
+                ": choose rules or a model"
+                if body.source
+                else ": no model is active, so choose rules or activate a model"
+            )
+        )
     model: ModelChoice | None = None
     if source == "model":
         if registered is None:
             raise InputError("model_id: source 'model' needs a registered model (or an active one)")
         path = model_path(data_dir, registered).resolve()
-        model = ModelChoice(path=path, sha256=registered.sha256, model_id=registered.id)
+        model = ModelChoice(
+            path=path, sha256=registered.sha256, model_id=registered.id, name=registered.name
+        )
     elif body.model_id is not None or body.model:
         raise InputError(f"model_id: a model needs source 'model', not {source!r}")
     return ArmOrder(

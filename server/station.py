@@ -151,6 +151,7 @@ class Station:
             session_service=self.session_service,
             data_dir=self.data_dir,
             limits=settings.safety,
+            simulated=settings.robot == "sim",
         )
         self.commands = ControllerCommands(
             self.sessions,
@@ -297,6 +298,7 @@ class Station:
             session=self.feed.summary["session"],
             trial=self.feed.summary["trial"],
             prompt=self.prompts.current,
+            prompt_clients=self.prompts.hub.clients,
             recorder=state["recorder"],
             liveview=LiveViewLink(url=LIVEVIEW_PATH) if self.liveview is not None else None,
             storage=Storage.model_validate(state["recorder"]["storage"]),

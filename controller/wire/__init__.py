@@ -26,9 +26,12 @@ from controller.wire.records import (
     EVENT_DTYPE,
     EVENT_TEXT_BYTES,
     PHASE,
+    REACHED_TARGET,
     RECORD_DTYPE,
+    SAFETY_WORDS,
     SCHEMA_VERSION,
     STOPPING_FLAGS,
+    SURFACE_EVENT_CODE,
     EventKind,
     SafetyFlag,
     TrialPhase,
@@ -37,6 +40,8 @@ from controller.wire.records import (
     encode_text,
     layout,
     phase_label,
+    safety_words,
+    target_index,
 )
 from controller.wire.status import ControllerStatus
 
@@ -47,10 +52,13 @@ __all__ = [
     "EVENT_TEXT_BYTES",
     "MAX_MESSAGE_BYTES",
     "PHASE",
+    "REACHED_TARGET",
     "RECORD_DTYPE",
+    "SAFETY_WORDS",
     "SCHEMA_VERSION",
     "SOURCES",
     "STOPPING_FLAGS",
+    "SURFACE_EVENT_CODE",
     "Command",
     "ControllerStatus",
     "EventKind",
@@ -65,4 +73,6 @@ __all__ = [
     "layout",
     "parse_command",
     "phase_label",
+    "safety_words",
+    "target_index",
 ]
