@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_training import RATE, records, trials
 
 from analysis.datasets import DatasetConfig
 from analysis.evaluation import evaluate, mlp_labeller, mlp_raw_labels
@@ -16,7 +17,6 @@ from analysis.training import TrainConfig, save_model, torch_reference, train
 from controller.errors import InputError
 from controller.mlp import MlpSource, load_model
 from controller.sources import FEATURES, Observation, parse_features
-from tests.test_training import RATE, records, trials
 
 torch = pytest.importorskip("torch")
 

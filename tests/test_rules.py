@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_evaluation import loop_trials
+from test_training import trials as synthetic_trials
 
 from analysis.datasets import LabelledTrial
 from analysis.evaluation import evaluate, source_labeller
@@ -13,8 +15,6 @@ from analysis.rules import Cues, RuleGrid, hysteresis, trailing_mean, tune_rules
 from controller.errors import InputError
 from controller.sources import Observation, RuleParams, RulesSource, tuned_rule_params
 from controller.subtask import CONTACT, DRIVING, IDLE
-from tests.test_evaluation import loop_trials
-from tests.test_training import trials as synthetic_trials
 
 RATE = 500.0
 PARAMS = [

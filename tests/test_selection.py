@@ -8,13 +8,13 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from test_training import trials
 
 from analysis.datasets import DatasetConfig
 from analysis.selection import CANDIDATES, choose, fit_model, select_model, split_participants
 from analysis.training import TrainConfig
 from controller.errors import InputError
 from controller.sources import RuleParams, load_rule_params
-from tests.test_training import trials
 
 pytest.importorskip("torch")
 
