@@ -185,7 +185,7 @@ class CommandHandler:
     ) -> tuple[SubtaskSource, ModelInfo | None]:
         """A fresh subtask source for a trial, and what identifies its model."""
         if source == "oracle":
-            if self.cfg.robot != "sim":
+            if not self.robot.has_truth:
                 # Ground truth exists only in the simulation: elsewhere it would steer blind.
                 raise CommandRefused(
                     "source: 'oracle' is the simulation's ground truth and the robot "

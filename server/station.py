@@ -151,7 +151,8 @@ class Station:
             session_service=self.session_service,
             data_dir=self.data_dir,
             limits=settings.safety,
-            simulated=settings.robot == "sim",
+            # A UDP peer may be the simulation (it says so per packet): the controller decides.
+            simulated=settings.robot == "sim" or settings.robot.startswith("udp://"),
         )
         self.commands = ControllerCommands(
             self.sessions,

@@ -19,6 +19,7 @@ from typing import Any
 
 import pytest
 
+from analysis.metrics import METRIC_KEYS
 from phrilab.browser import chromium
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -646,7 +647,7 @@ def test_results_page_of_a_protocol_with_two_finished_sessions(
         assert high == significant(row["ci_high"] * scale[row["metric"]])
     # The ANOVA: two participants with both conditions, every metric.
     assert a["anova_participants"] == ["R01", "R02"]
-    assert len(shown["anova"]) == len(a["anova"]) == 7
+    assert len(shown["anova"]) == len(a["anova"]) == len(METRIC_KEYS)
     f_by_metric = {r["metric"]: r["f"] for r in a["anova"]}
     for r in shown["anova"]:
         assert float(r["f"]) == significant(f_by_metric[r["metric"]]), r

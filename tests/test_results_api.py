@@ -17,6 +17,7 @@ import pytest
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
+from analysis.metrics import METRIC_KEYS
 from server.priority import BACKGROUND_NICE, background_cpu
 
 TOKEN = "results-test-token"
@@ -107,7 +108,7 @@ def test_results_are_the_analysis_of_the_database_and_follow_its_changes(
     assert [{**r, "significant": bool(r["significant"])} for r in expected.pairwise] == a[
         "pairwise"
     ]
-    assert a["anova"] == expected.anova and len(a["anova"]) == 7
+    assert a["anova"] == expected.anova and len(a["anova"]) == len(METRIC_KEYS)
     assert a["sessions"] == expected.progress and a["n_sessions_completed"] == 2
     assert all(s["valid_slots"] == s["slots"] == 2 for s in a["sessions"])
     assert a["order_balance"] == expected.order_balance

@@ -119,7 +119,9 @@ def test_the_source_is_recorded_and_oracle_is_refused_off_the_simulation(
         database_url=db_url,
         operator_token=TOKEN,
         station="unit",
-        robot="udp://127.0.0.1:7600",
+        robot="franka://172.16.0.2",  # a real arm: no ground truth
+        rate_hz=1000,
+        sensors="netft://10.0.0.11,10.0.0.12",
     )
     app = create_app(settings, ServerOptions(controller=False, flush_s=0.05, poll_s=0.005))
     with TestClient(app, raise_server_exceptions=False) as client:
@@ -137,13 +139,17 @@ def test_the_source_is_recorded_and_oracle_is_refused_off_the_simulation(
 def test_the_controller_refuses_oracle_with_a_real_robot() -> None:
     from controller.command_handler import CommandHandler
     from controller.config import ControllerConfig
+    from controller.drivers.sim import SimRobot
+    from controller.drivers.udp import UdpRobot, parse_udp_url
     from controller.wire.commands import CommandRefused
 
     handler = CommandHandler.__new__(CommandHandler)  # only its source factory is used
     handler.cfg = ControllerConfig(robot="udp://10.0.0.5:7600")
+    handler.robot = UdpRobot(parse_udp_url("udp://10.0.0.5:7600"))  # no state: no STATUS_SIM
     with pytest.raises(CommandRefused, match="is not simulated"):
         handler._prepare_source("oracle", None)
     handler.cfg = ControllerConfig(robot="sim")
+    handler.robot = SimRobot()
     assert handler._prepare_source("oracle", None)[0].name == "oracle"
 
 

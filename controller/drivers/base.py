@@ -114,6 +114,12 @@ class RobotDriver(ABC):
         return STATE_TIMEOUT_PERIODS / self.rate_hz
 
     @property
+    def has_truth(self) -> bool:
+        """True when the states carry a simulation's ground-truth subtask (RobotState.truth):
+        only then may the oracle source steer a trial."""
+        return False
+
+    @property
     def reconnects_on_reset(self) -> bool:
         """True when `request_reset` also re-opens a lost link (a robot whose state stopped
         arriving comes back only on the operator's reset); else the link returns by itself."""

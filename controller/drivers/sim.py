@@ -60,6 +60,10 @@ class SimRobot(RobotDriver):
 
     config: SimRobotConfig = field(default_factory=SimRobotConfig)
 
+    @property
+    def has_truth(self) -> bool:
+        return True
+
     def __post_init__(self) -> None:
         self.rate_hz = self.config.rate_hz
         self._material = load_material(self.config.material)

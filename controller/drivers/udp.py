@@ -45,6 +45,7 @@ from controller.wire.robot_udp import (
     STATE,
     STATE_BODY,
     STATE_SIZE,
+    STATUS_SIM,
     U32,
     VERSION,
     SessionPacket,
@@ -197,6 +198,11 @@ class UdpRobot(RobotDriver):
         arrived as long as the loop's own work takes under half a period.
         """
         return self.config.timeout_periods * self._period_s
+
+    @property
+    def has_truth(self) -> bool:
+        """The peer's newest state says it is a simulation (STATUS_SIM): its truth is real."""
+        return len(self._fields) > 7 and bool(int(self._fields[7]) & STATUS_SIM)
 
     def link_stats(self) -> Mapping[str, int | float | bool | str]:
         """Datagram counts since connect() (UdpRobotStats)."""
