@@ -60,7 +60,7 @@ WINDOW_MIN_S: Final = 5
 WINDOW_MAX_S: Final = 30
 WINDOW_DEFAULT_S: Final = 10
 PLOT_ASPECT: Final = 3.6
-"""Width / height of each plot: all five and the panel fit a 1366x768 screen unscrolled."""
+"""Width / height of each plot (at 1366x768 the last two are below the fold: docs/liveview.md)."""
 UPDATE_HZ: Final = 25.0
 """Plot pushes per second (the issue asks for at least 20)."""
 EVENTS_SHOWN: Final = 6

@@ -126,8 +126,7 @@ def test_a_franka_session_from_the_console(
             "--sensors",
             participant.sensors,
             "--rate",
-            "1000",
-            "--no-realtime",
+            "1000",  # real-time scheduling on (the default): libfranka's 1 kHz needs it
         ]
     )
     participant.watch()
