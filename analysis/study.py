@@ -31,6 +31,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -683,12 +684,7 @@ def simulate_draws(
     from analysis.figures import render
 
     specs = draw_specs(spec, draws)
-    dest = Path(out)
-    if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
-        raise InputError(f"output folder {dest} exists and is not empty (never overwritten)")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
-    try:
+    with _new_folder(out) as tmp:
         summaries, entries = [], []
         t0 = time.perf_counter()
         for d, result in enumerate(simulate_studies(specs, jobs, progress)):
@@ -713,12 +709,6 @@ def simulate_draws(
         png, svg = render(draws_figure(document))
         (tmp / "effects.png").write_bytes(png)
         (tmp / "effects.svg").write_bytes(svg)
-        if dest.exists():
-            dest.rmdir()
-        tmp.rename(dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return document
 
 
@@ -752,14 +742,28 @@ def trial_metadata(plan: StudyPlan, t: PlannedTrial, run: TrialRun) -> dict[str,
     }
 
 
-def write_study(result: StudyResult, out: str | Path) -> Path:
-    """Write the manifest and trial files into `out` (which must not exist or be empty)."""
+@contextmanager
+def _new_folder(out: str | Path) -> Iterator[Path]:
+    """A hidden sibling of `out` to fill, renamed to `out` when the block ends without error
+    (a failure leaves nothing). `out` must not exist or be empty: InputError otherwise."""
     dest = Path(out)
     if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
         raise InputError(f"output folder {dest} exists and is not empty (never overwritten)")
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
     try:
+        yield tmp
+        if dest.exists():
+            dest.rmdir()
+        tmp.rename(dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_study(result: StudyResult, out: str | Path) -> Path:
+    """Write the manifest and trial files into `out` (which must not exist or be empty)."""
+    with _new_folder(out) as tmp:
         (tmp / "trials").mkdir()
         plan = result.plan
         entries = []
@@ -803,10 +807,4 @@ def write_study(result: StudyResult, out: str | Path) -> Path:
             "trials": entries,
         }
         (tmp / "study.json").write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
-        if dest.exists():
-            dest.rmdir()
-        tmp.rename(dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return dest
+    return Path(out)
