@@ -232,8 +232,8 @@ def test_storage_faults_mid_trial_strand_no_trial(
     try:
         lock.execute("BEGIN EXCLUSIVE")
         wait_for(lambda: controller_done(client), 30.0, "the controller to end its trial")
-        time.sleep(1.0)
-        assert not storage(client)["ok"]
+        # A blocked write fails after SQLite's busy timeout (server.db, 5 s); then it shows.
+        wait_for(lambda: not storage(client)["ok"], 20.0, "the storage to be reported down")
     finally:
         lock.execute("ROLLBACK")
         lock.close()
