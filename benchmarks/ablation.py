@@ -23,14 +23,11 @@ from analysis.cache import cached_trials
 from analysis.rules import selection_figures
 from analysis.selection import CANDIDATES, SELECTION_SEED, fit_model, score_model, selection_split
 from analysis.study import preset
+from benchmarks.select_model import delay_text, pct
 from controller.sources import FEATURE_NAMES, FEATURES
 
 SUBSETS = ("v,f_int,f_h", "v,f_int", "v,f_h", "f_int,f_h", "f_h", "f_int", "v")
 SHORT = {full: short for short, full in FEATURE_NAMES.items()}
-
-
-def pct(x: float | None) -> str:
-    return "-" if x is None else f"{x * 100:.2f}"
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
@@ -42,8 +39,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         s, t = r["select"], r["testing"]
         by = " / ".join(pct(t["processed_by_condition"][c]) for c in ("C1", "C2", "C3"))
-        d = t["delay_ms_median"]
-        delay = " / ".join("-" if d[k] is None else f"{d[k]:.0f}" for k in ("driving", "contact"))
+        delay = delay_text(t["delay_ms_median"])
         lines.append(
             f"| {r['features']} | {pct(s['raw_accuracy'])} | {pct(s['processed_accuracy'])} | "
             f"{pct(t['raw_accuracy'])} | {by} | {delay} | "

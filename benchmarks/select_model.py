@@ -33,6 +33,11 @@ def pct(x: float | None) -> str:
     return "-" if x is None else f"{x * 100:.2f}"
 
 
+def delay_text(d: dict[str, float | None]) -> str:
+    """Median Driving / Contact delays, ms ("-" for none)."""
+    return " / ".join("-" if d[k] is None else f"{d[k]:.0f}" for k in ("driving", "contact"))
+
+
 def markdown(rows: list[dict[str, Any]], chosen: str) -> str:
     lines = [
         "| configuration | inner val % | select raw % | select processed % | "
@@ -40,8 +45,7 @@ def markdown(rows: list[dict[str, Any]], chosen: str) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        d = r["delay_ms_median"]
-        delay = " / ".join("-" if d[k] is None else f"{d[k]:.0f}" for k in ("driving", "contact"))
+        delay = delay_text(r["delay_ms_median"])
         name = f"**{r['name']}** (chosen)" if r["name"] == chosen else r["name"]
         lines.append(
             f"| {name} | {pct(r['inner_validation_accuracy'])} | {pct(r['raw_accuracy'])} | "
