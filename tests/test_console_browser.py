@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from processes import wait_for
 
 from analysis.metrics import METRIC_KEYS
 from phrilab.browser import chromium
@@ -219,10 +220,15 @@ def test_a_whole_session_from_the_console(browser: Any, station: Any, tmp_path: 
     c.key("d")
     c.expect("#dialog").to_contain_text("Redo trial 2")
     c.key("Enter")
+    # The abort re-queued the slot already (two rows before the redo lands): the redo takes
+    # that attempt and marks the aborted one invalid, so wait for the mark, not the rows.
+    wait_for(
+        lambda: c.get(f"/api/trials/{second['id']}")["invalid"], timeout_s=10, what="redo's mark"
+    )
     c.expect('#queue tr[data-slot="1"]').to_have_count(2)
     attempts = [t for t in c.trials(session["id"]) if t["slot"] == 1]
     assert sorted((t["attempt"], t["status"]) for t in attempts) == [(1, "aborted"), (2, "pending")]
-    assert next(t for t in attempts if t["attempt"] == 1)["invalid"]
+    assert next(t for t in attempts if t["attempt"] == 1)["invalid_reason"].startswith("redone")
     redo = next(t for t in attempts if t["attempt"] == 2)
 
     c.key("a")
