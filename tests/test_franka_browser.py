@@ -1,7 +1,7 @@
 """A session run from the operator console (Debian's Chromium through Playwright) against
 `phrilab serve --robot franka://... --sensors netft://...`: the franka-sim test robot through
 libfranka, two emulated ATI Net F/T boxes, and a scripted participant in this process who
-pushes the drill through free space into a workpiece (a spring 30 mm out), holds on, and pulls
+pushes the drill through free space into a workpiece (a spring 80 mm out), holds on, and pulls
 back when the prompt says RETRACT. The console arms the trial with the rules source; the
 participant's prompt page goes START -> progress -> RETRACT and the session completes.
 
@@ -28,7 +28,12 @@ pytestmark = [pytest.mark.browser, pytest.mark.franka, pytest.mark.slow]
 
 SHOTS = Path(__file__).resolve().parent.parent / "artifacts" / "screenshots"
 VIEWPORT = {"width": 1366, "height": 768}
-SURFACE_M = 0.03  # the workpiece's surface along the drilling axis, from home
+# The workpiece's surface along the drilling axis, from home. The approach must outlast the
+# subtask processor's 1 s hold (controller.processor.HOLD_S): a processed label changes at
+# most once a second, so with the surface 30 mm out (0.8 s at C1's 37.5 mm/s under the push)
+# Driving was still held when the bit reached the depth limit, the label never became Contact
+# and the prompt went START -> RETRACT with no progress screen. 80 mm is about 2 s.
+SURFACE_M = 0.08
 STIFFNESS_NPM = 500.0  # the workpiece pushing back: 30 mm deep at rest under the push
 PUSH_N = 15.0
 PULL_N = -10.0
@@ -114,12 +119,6 @@ def participant(tmp_path: Path) -> Iterator[Participant]:
         p.stop()
 
 
-@pytest.mark.xfail(
-    reason="open (issue 16): since the tuned rules and the depth from physics merged, the "
-    "scripted spring workpiece reaches the depth limit (RETRACT, session completed) without "
-    "the rules ever labelling Contact, so the prompt's progress screen never shows",
-    strict=False,
-)
 def test_a_franka_session_from_the_console(
     browser: Any, sim: FrankaSim, participant: Participant, serve_process: Any
 ) -> None:
