@@ -1,6 +1,7 @@
 """A session run from the operator console (Debian's Chromium through Playwright) against
 `phrilab serve --robot franka://... --sensors netft://...`: the franka-sim test robot through
-libfranka, two emulated ATI Net F/T boxes, and a scripted participant in this process who
+libfranka, two emulated ATI Net F/T boxes, and a scripted participant in a process of its own
+(beside the boxes, as a person and two sensor boxes are beside the station's computer) who
 pushes the drill through free space into a workpiece (a spring 80 mm out), holds on, and pulls
 back when the prompt says RETRACT. The console arms the trial with the rules source; the
 participant's prompt page goes START -> progress -> RETRACT and the session completes.
@@ -9,6 +10,7 @@ Screenshots land in artifacts/screenshots/ (franka-*.png)."""
 
 from __future__ import annotations
 
+import multiprocessing
 import shutil
 import threading
 import time
@@ -20,7 +22,7 @@ import pytest
 
 from benchmarks.franka_sim import FrankaSim
 from controller.drivers.netft_emulator import NetFTEmulator
-from controller.stream import StreamReader, stream_name
+from controller.stream import StreamError, StreamReader, stream_name
 from controller.wire import PHASE
 from phrilab.browser import chromium
 
@@ -78,9 +80,9 @@ class Participant:
         reader: StreamReader | None = None
         while not self._stop.wait(0.002):
             if reader is None:
-                try:
+                try:  # the station may not have started its controller yet
                     reader = StreamReader(stream_name(self.data_dir), start="newest")
-                except (OSError, ValueError):
+                except (OSError, ValueError, StreamError):
                     continue
             recs = reader.read().records
             if recs.size:
@@ -109,18 +111,42 @@ def sim(tmp_path: Path) -> Iterator[FrankaSim]:
         yield s
 
 
-@pytest.fixture
-def participant(tmp_path: Path) -> Iterator[Participant]:
-    p = Participant(tmp_path / "data")
+def _participant_process(data_dir: str, sensors: Any, stop: Any) -> None:
+    """The participant and its two boxes, until `stop` is set: in their own process, so the
+    boxes' 1 kHz streams never wait for this test's browser driver (one GIL, and on a 2-core
+    machine a box that misses 0.45 s faults the trial: the sensors' staleness limit)."""
+    p = Participant(Path(data_dir))
     p.start()
     try:
-        yield p
+        sensors.put(p.sensors)
+        p.watch()
+        stop.wait()
     finally:
         p.stop()
 
 
+@pytest.fixture
+def participant(tmp_path: Path) -> Iterator[str]:
+    """The participant's process; yields the --sensors URL of its boxes. It watches the
+    stream of the station's data directory (tmp_path / "data") from the start."""
+    ctx = multiprocessing.get_context("spawn")
+    sensors, stop = ctx.Queue(), ctx.Event()
+    proc = ctx.Process(
+        target=_participant_process, args=(str(tmp_path / "data"), sensors, stop), daemon=True
+    )
+    proc.start()
+    try:
+        yield sensors.get(timeout=60)
+    finally:
+        stop.set()
+        proc.join(10)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5)
+
+
 def test_a_franka_session_from_the_console(
-    browser: Any, sim: FrankaSim, participant: Participant, serve_process: Any
+    browser: Any, sim: FrankaSim, participant: str, serve_process: Any
 ) -> None:
     from playwright.sync_api import expect
 
@@ -129,12 +155,11 @@ def test_a_franka_session_from_the_console(
             "--robot",
             f"{sim.url}?timeout_ms=300",  # the test robot shares a loaded machine
             "--sensors",
-            participant.sensors,
+            participant,
             "--rate",
             "1000",  # real-time scheduling on (the default): libfranka's 1 kHz needs it
         ]
     )
-    participant.watch()
     api = station.client()
     assert api.get("/api/controller").json()["status"]["robot"]["driver"].startswith("franka://")
     made = api.post(
