@@ -3,8 +3,9 @@
 
     GET /live/?token=TOKEN       the page; sets the `phrilab_live` cookie (HttpOnly, Strict)
     GET /live/{path}             viser's other HTTP files (cookie, token query or Bearer)
-    WS  /live/{path}             viser's WebSocket: the cookie or `?token=`, and an Origin, if
-                                 sent, of this server (close 4401 / 4403 otherwise)
+    WS  /live, /live/{path}      viser's WebSocket (its page opens /live): the cookie or
+                                 `?token=`, and an Origin, if sent, of this server (close 4401
+                                 / 4403 otherwise)
 
 Without the token: 401 (HTTP) or close code 4401 (WebSocket), nothing of viser's sent.
 """
@@ -74,8 +75,9 @@ def _origin_ok(websocket: WebSocket) -> bool:
     return urlsplit(origin).netloc == websocket.headers.get("host", "")
 
 
+@router.websocket("/live")  # what viser's page opens: the page's path without its slash
 @router.websocket("/live/{path:path}")
-async def live_ws(path: str, websocket: WebSocket) -> None:
+async def live_ws(websocket: WebSocket, path: str = "") -> None:
     token = _presented(dict(websocket.query_params), dict(websocket.cookies), None)
     offered = [
         p.strip()
