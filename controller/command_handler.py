@@ -83,7 +83,7 @@ class _Request:
     """A command waiting for the loop to apply it; `prepared` holds what was built for it in
     the channel thread (an arm's subtask source)."""
 
-    __slots__ = ("command", "done", "error", "prepared", "result")
+    __slots__ = ("command", "done", "error", "prepared", "result", "state")
 
     def __init__(self, command: Command, prepared: Any = None) -> None:
         self.command = command
@@ -91,6 +91,7 @@ class _Request:
         self.done = threading.Event()
         self.result: msgspec.Struct = EmptyResult()
         self.error: CommandError | None = None
+        self.state = "queued"  # -> "taken" by the loop, or "withdrawn" by a busy reply
 
 
 class CommandHandler:
@@ -123,6 +124,7 @@ class CommandHandler:
         self.trial = ActiveTrial(default)
         self.stop = threading.Event()  # set by shutdown
         self._inbox: deque[_Request] = deque()
+        self._taking = threading.Lock()  # a request is taken by the loop or withdrawn, never both
         self._models: dict[str, _Model] = {}
         self._apply_by_type: dict[type, Callable[[Any, Any], msgspec.Struct]] = {
             ArmRequest: self._arm,
@@ -165,9 +167,16 @@ class CommandHandler:
         req = _Request(cmd, prepared)
         self._inbox.append(req)
         if not req.done.wait(timeout=TAKE_TIMEOUT_S):
-            raise CommandBusy(
-                f"the control loop did not take the command within {TAKE_TIMEOUT_S:g} s"
-            )
+            with self._taking:
+                withdrawn = req.state == "queued"
+                if withdrawn:  # a refused command must never run later: the loop skips it
+                    req.state = "withdrawn"
+            if withdrawn:
+                raise CommandBusy(
+                    f"the control loop did not take the command within {TAKE_TIMEOUT_S:g} s: "
+                    "it was not applied"
+                )
+            req.done.wait()  # the loop took it just now: its answer follows within a cycle
         if req.error is not None:
             raise req.error
         return req.result
@@ -205,7 +214,12 @@ class CommandHandler:
     def apply_pending(self) -> None:
         """Apply every queued command (the loop, between cycles)."""
         while self._inbox:
-            self._apply(self._inbox.popleft())
+            req = self._inbox.popleft()
+            with self._taking:  # uncontended unless a reply is timing out this very moment
+                if req.state == "withdrawn":
+                    continue
+                req.state = "taken"
+            self._apply(req)
 
     def _apply(self, req: _Request) -> None:
         cmd = req.command

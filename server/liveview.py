@@ -60,10 +60,7 @@ WINDOW_MIN_S: Final = 5
 WINDOW_MAX_S: Final = 30
 WINDOW_DEFAULT_S: Final = 10
 PLOT_ASPECT: Final = 3.6
-"""Width / height of each plot."""
-TABS: Final = ("Forces, depth", "Velocity, b, alpha", "Classifier")
-"""The plots' tabs, in order: no tab holds more plots than fit above the fold at 1366x768
-with the panel above them (docs/liveview.md has the measured layout)."""
+"""Width / height of each plot (at 1366x768 the last two are below the fold: docs/liveview.md)."""
 UPDATE_HZ: Final = 25.0
 """Plot pushes per second (the issue asks for at least 20)."""
 EVENTS_SHOWN: Final = 6
@@ -309,7 +306,6 @@ class PlotSpec:
     series: tuple[dict[str, Any], ...]
     scales: dict[str, Any] = field(default_factory=dict)
     axes: tuple[dict[str, Any], ...] | None = None
-    tab: str = TABS[0]
 
 
 _IDLE, _DRIVING, _CONTACT = (_hex(SUBTASK_RGB[i]) for i in range(3))
@@ -333,7 +329,6 @@ PLOTS: Final = (
             {"label": "v", "stroke": "#1f77b4", "width": 1.5},
             {"label": "v_ref", "stroke": "#9467bd", "width": 1, "dash": (4, 3)},
         ),
-        tab=TABS[1],
     ),
     PlotSpec(
         "subtask",
@@ -353,7 +348,6 @@ PLOTS: Final = (
             {"label": "label", "stroke": "#000000", "width": 2, "scale": "label"},
         ),
         scales={"p": {"range": (0.0, 1.05)}, "label": {"range": (-1.3, 2.3)}},
-        tab=TABS[2],
         axes=(
             {},
             {"scale": "p"},
@@ -376,7 +370,6 @@ PLOTS: Final = (
         ),
         scales={"b": {"auto": True}, "alpha": {"auto": True}},
         axes=({}, {"scale": "b"}, {"scale": "alpha", "side": 1, "grid": {"show": False}}),
-        tab=TABS[1],
     ),
     PlotSpec(
         "depth",
@@ -741,19 +734,16 @@ class LiveView:
             self._clear_pending = True
 
         x, y = _no_data(self._window_s)
-        tabs = gui.add_tab_group()
-        for name in TABS:
-            with tabs.add_tab(name):
-                for spec in (p for p in PLOTS if p.tab == name):
-                    self._plots[spec.key] = gui.add_uplot(
-                        data=(x, *(y[:, 0] for _ in spec.channels)),
-                        series=({"label": "t since arm (s)"}, *spec.series),  # type: ignore[arg-type]
-                        title=spec.title,
-                        scales={"x": {"time": False}, **spec.scales},
-                        axes=spec.axes,  # type: ignore[arg-type]
-                        legend={"show": True, "live": True},
-                        aspect=PLOT_ASPECT,
-                    )
+        for spec in PLOTS:
+            self._plots[spec.key] = gui.add_uplot(
+                data=(x, *(y[:, 0] for _ in spec.channels)),
+                series=({"label": "t since arm (s)"}, *spec.series),  # type: ignore[arg-type]
+                title=spec.title,
+                scales={"x": {"time": False}, **spec.scales},
+                axes=spec.axes,  # type: ignore[arg-type]
+                legend={"show": True, "live": True},
+                aspect=PLOT_ASPECT,
+            )
         with gui.add_folder("Events", expand_by_default=False):
             self._events_md = gui.add_markdown("(none yet)")
         self._scene = self._build_scene(server)

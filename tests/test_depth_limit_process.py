@@ -1,7 +1,8 @@
 """Issue 14's weak model, through the real controller process: a model trained for one epoch
-on two trials drives the adaptation of a real `phrilab controller` (simulated robot, its own
-process, commands over the channel, records in the trial log), and the hole stays within
-target + margin in every condition, RETRACT shows, and no command pushes past the limit.
+on two trials, and one that says Contact whatever it sees, drive the adaptation of a real
+`phrilab controller` (simulated robot, its own process, commands over the channel, records in
+the trial log), and the hole stays within target + margin in every condition, RETRACT shows,
+and no command pushes past the limit.
 
 The oracle is the simulated workpiece, which the controller never sees: its surface (given
 to the robot with --sim-surface) and its contact stiffness (the plywood preset), from which
@@ -18,7 +19,7 @@ from processes import controller_process, wait_for
 
 from controller.channel import ChannelClient
 from controller.conditions import library
-from controller.mlp import load_model
+from controller.mlp import encode_model, load_model, write_model
 from controller.sim.material import PRESETS
 from controller.subtask import CONTACT
 from controller.trial import TrialSettings
@@ -51,10 +52,38 @@ def weak_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return model
 
 
-def test_a_one_epoch_model_in_the_controller_never_drills_past_the_limit(
-    weak_model: Path, tmp_path: Path
+@pytest.fixture(scope="module")
+def always_contact(weak_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The weak model with its last layer replaced: Contact whatever the input (a valid
+    model file, so the controller loads it as any other; the worst a classifier can do to the
+    surface)."""
+    weak = load_model(weak_model)
+    kernels = [k.copy() for k in weak.kernels]
+    biases = [b.copy() for b in weak.biases]
+    kernels[-1][:] = 0.0
+    biases[-1][:] = np.array([0.0, 0.0, 50.0], dtype=np.float32)  # idle, driving, contact
+    data = encode_model(
+        kernels,
+        biases,
+        mean=weak.mean,
+        std=weak.std,
+        window=weak.window,
+        rate_hz=weak.rate_hz,
+        transform=weak.transform,
+        scale=weak.scale,
+        info={"note": "always Contact (tests/test_depth_limit_process.py)"},
+        features=weak.features,
+    )
+    return write_model(tmp_path_factory.mktemp("adversarial") / "always-contact.phm", data)
+
+
+@pytest.mark.parametrize("which", ["one-epoch", "always-contact"])
+def test_a_bad_model_in_the_controller_never_drills_past_the_limit(
+    which: str, weak_model: Path, always_contact: Path, tmp_path: Path
 ) -> None:
-    assert load_model(weak_model).header["training"]["epochs_run"] == 1
+    model = weak_model if which == "one-epoch" else always_contact
+    if which == "one-epoch":
+        assert load_model(model).header["training"]["epochs_run"] == 1
     conditions = library()
     data = tmp_path / "data"
     data.mkdir()
@@ -69,7 +98,7 @@ def test_a_one_epoch_model_in_the_controller_never_drills_past_the_limit(
                 condition=conditions[name].to_dict(),
                 target_depth_m=TARGET_M,
                 source="model",
-                model=str(weak_model),
+                model=str(model),
             )
             wait_for(
                 lambda: client.request("status")["phase"] in ("done", "aborted", "faulted"),

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import wait_for
 
 from controller.channel import ChannelClient
 from controller.conditions import library
@@ -110,9 +111,9 @@ def test_the_record_holds_what_the_driver_sent(tmp_path: Path, limited: None) ->
     runner.start()
     try:
         with ChannelClient(cfg.data_dir) as client:
-            for _ in range(500):
-                if client.answers():
-                    break
+            # The loop thread opens the channel when it starts: wait for it (a busy machine
+            # can take longer than any fixed number of immediate retries).
+            wait_for(client.answers, 30.0, "the controller's channel")
             client.request(
                 "arm", trial_id=5, condition=library()["C3"].to_dict(), target_depth_m=0.005
             )
@@ -128,3 +129,38 @@ def test_the_record_holds_what_the_driver_sent(tmp_path: Path, limited: None) ->
     assert np.abs(mine["v_adm_mps"]).max() > 2 * LIMIT_MPS
     assert np.abs(records["v_ref_mps"]).max() <= LIMIT_MPS
     assert records["v_ref_mps"].tolist() == robot.sent  # one send per published cycle
+
+
+def test_a_command_refused_busy_is_never_applied_later(tmp_path: Path) -> None:
+    """The channel answers BUSY when the loop does not take a command within 2 s; that
+    command must then be dropped, not applied when the loop catches up (an arm refused to
+    the operator must not start a trial a moment later). The same arm taken in time starts
+    the trial (the control)."""
+    from controller.wire.commands import ArmRequest, CommandBusy
+
+    cfg = ControllerConfig(
+        data_dir=tmp_path / "d",
+        realtime=False,
+        warm_cache=False,
+        sim=SimSettings(participant="fast"),
+    )
+    ctl = Controller(cfg, log=lambda _: None)
+    ctl.robot.connect()
+    ctl.trial_log.start()
+    try:
+        ctl.cycle_once()  # the first robot state: an arm can be applied from here on
+        arm = ArmRequest(id=1, trial_id=9, condition=library()["C1"], target_depth_m=0.005)
+        with pytest.raises(CommandBusy, match="not applied"):
+            ctl.commands.handle(arm)  # nothing runs the loop: it is not taken in 2 s
+        ctl.commands.apply_pending()  # the loop catching up
+        assert not ctl.loop.trial_running()
+        # The control: taken while the channel thread still waits, it starts the trial.
+        replies: list[object] = []
+        waiter = threading.Thread(target=lambda: replies.append(ctl.commands.handle(arm)))
+        waiter.start()
+        wait_for(lambda: ctl.commands._inbox, 5.0, "the arm in the loop's inbox")
+        ctl.commands.apply_pending()
+        waiter.join(5.0)
+        assert ctl.loop.trial_running() and len(replies) == 1
+    finally:
+        ctl.safe_stop()

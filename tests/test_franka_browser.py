@@ -153,7 +153,10 @@ def test_a_franka_session_from_the_console(
     station = serve_process(
         extra=[
             "--robot",
-            f"{sim.url}?timeout_ms=300",  # the test robot shares a loaded machine
+            # The test robot shares a loaded 2-core machine with its own physics, two
+            # browsers and the sensor boxes: 600 ms (the real robot's is 20 ms), which also
+            # sets the sensors' staleness limit to 0.9 s (1.5x; controller.process).
+            f"{sim.url}?timeout_ms=600",
             "--sensors",
             participant,
             "--rate",

@@ -1,9 +1,8 @@
 """The live view in a real browser: Debian's Chromium through Playwright opens it before the
 controller starts (offline, empty plots), then a controller process runs a trial; the plot
 data arrives in the page's uPlot charts (read through viser's own test points), the x axes
-follow it, the canvases change, the panel shows the trial; every tab's plots fit above the fold
-at 1366x768 with the trial's panel above them; screenshots go to artifacts/screenshots/
-(liveview.png, liveview-tab-N.png)."""
+follow it, the canvases change, the panel shows the trial; a screenshot goes to
+artifacts/screenshots/liveview.png."""
 
 from __future__ import annotations
 
@@ -20,17 +19,11 @@ from test_liveview import C3
 
 from controller.channel import ChannelClient
 from phrilab.browser import launch
-from server.liveview import PLOTS, TABS, LiveView
+from server.liveview import PLOTS, LiveView
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 SCREENSHOT = Path(__file__).resolve().parents[1] / "artifacts" / "screenshots" / "liveview.png"
-VIEWPORT = {"width": 1366, "height": 768}
-
-# The top and bottom (px) of every chart the page shows now (hidden tabs' charts excluded).
-_VISIBLE_JS = """() => [...document.querySelectorAll('.uplot')]
-    .filter(e => e.offsetParent !== null)
-    .map(e => { const r = e.getBoundingClientRect(); return [r.top, r.bottom]; })"""
 
 # Per chart in the page: its series labels, point count, oldest and newest x, x-axis range,
 # each series' max and min.
@@ -75,10 +68,8 @@ def test_live_view_in_chromium(tmp_path: Path) -> None:
     with LiveView(data, port=0) as live, sync_api.sync_playwright() as pw:
         browser = launch(pw)
         try:
-            page = browser.new_page(viewport=VIEWPORT)
+            page = browser.new_page(viewport={"width": 1366, "height": 768})
             page.goto(live.url)
-            for name in (*TABS[1:], TABS[0]):  # a tab's charts mount when it is first shown
-                page.get_by_role("tab", name=name).click()
             page.wait_for_function(
                 "() => Object.keys(window.__viserTestpoints?.uplots ?? {}).length === 5",
                 timeout=20_000,
@@ -109,22 +100,6 @@ def test_live_view_in_chromium(tmp_path: Path) -> None:
     assert SCREENSHOT.stat().st_size > 10_000
 
 
-def fold_check(page: Any) -> dict[str, list[list[float]]]:
-    """Each tab shown in turn: its charts' [top, bottom] (px), a screenshot of each."""
-    shown = {}
-    for i, name in enumerate(TABS):
-        page.get_by_role("tab", name=name).click()
-        boxes = wait_for(
-            lambda: (b := page.evaluate(_VISIBLE_JS)) and all(y1 > y0 for y0, y1 in b) and b,
-            10.0,
-            f"the {name} tab's charts",
-        )
-        page.screenshot(path=str(SCREENSHOT.with_name(f"liveview-tab-{i + 1}.png")))
-        shown[name] = boxes
-    page.get_by_role("tab", name=TABS[0]).click()
-    return shown
-
-
 def _run_trial(page: Any, live: LiveView, client: ChannelClient) -> tuple[Any, ...]:
     """Arm a C3 trial: the page's charts in contact and 0.5 s later, two canvas shots, then
     (paused) the settled charts, the screenshot and the page's text."""
@@ -135,11 +110,6 @@ def _run_trial(page: Any, live: LiveView, client: ChannelClient) -> tuple[Any, .
     during = wait_for(
         lambda: (c := charts(page))["depth"]["max"][0] > 2.0 and c, 20.0, "page depth"
     )
-    # Every plot above the fold, tab by tab, with the running trial's (longest) panel above.
-    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-    for name, boxes in fold_check(page).items():
-        assert len(boxes) == sum(spec.tab == name for spec in PLOTS), (name, boxes)
-        assert all(bottom <= VIEWPORT["height"] for _, bottom in boxes), (name, boxes)
     fps = page.evaluate(_FPS_JS)
     print(f"live view in chromium: {fps:.1f} frames/s while a trial runs")
     assert fps > 0.5, fps  # docs/liveview.md says what to expect under software rendering
