@@ -133,7 +133,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
     from benchmarks import stop_process
-    from benchmarks.loop import _wait_for, random_model, start_controller
+    from benchmarks.loop import random_model, start_controller, wait_for
     from controller.conditions import library
     from controller.errors import InputError
     from phrilab.browser import chromium_path, launch
@@ -171,7 +171,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                         arg=len(PLOTS),
                         timeout=60_000,
                     )
-                _wait_for(lambda: live.stats()["clients"] == args.clients, 30.0, "the pages")
+                wait_for(lambda: live.stats()["clients"] == args.clients, 30.0, "the pages")
                 chrome = _descendants(me, "chrom")
                 cpu0, own0, t0 = _cpu_s(chrome), os.times(), time.monotonic()
                 pushes0, skipped0 = live.pushes, live.skipped_ticks

@@ -107,7 +107,8 @@ def _reader(name: str, seconds: float, out: str) -> None:
     np.savez(out, lost=lost, torn=torn, **arrays)
 
 
-def _wait_for(predicate: Any, timeout_s: float, what: str) -> Any:
+def wait_for(predicate: Any, timeout_s: float, what: str) -> Any:
+    """The predicate's first truthy value, polled every 50 ms; RuntimeError after timeout_s."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         value = predicate()
@@ -153,7 +154,7 @@ def start_controller(
     )
     client = ChannelClient(data_dir)
     try:
-        _wait_for(client.answers, 30.0, "the controller")
+        wait_for(client.answers, 30.0, "the controller")
     except BaseException:
         proc.kill()
         proc.wait()

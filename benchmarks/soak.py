@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.loop import wait_for
+
 CONDITIONS = ("C1", "C2", "C3")
 MAX_TIME_SCALE = 50.0
 """The simulation's fastest (controller.config: time_scale 0.1-50)."""
@@ -52,16 +54,6 @@ def _free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return int(probe.getsockname()[1])
-
-
-def _wait(predicate: Any, timeout_s: float, what: str) -> Any:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise RuntimeError(f"timed out waiting for {what}")
 
 
 def soak(
@@ -118,7 +110,7 @@ def soak(
             return bool(state.get("reachable"))
 
         try:
-            _wait(up, 300.0, "the server and its controller")
+            wait_for(up, 300.0, "the server and its controller")
         except RuntimeError:
             log.flush()
             tail = Path(log.name).read_text(errors="replace")[-3000:]
@@ -153,7 +145,7 @@ def soak(
                     row = client.get(f"/api/trials/{tid}").json()
                     return row if row["status"] in FINISHED else None
 
-                row = _wait(ended, trial_timeout_s, f"trial {trial['id']}")
+                row = wait_for(ended, trial_timeout_s, f"trial {trial['id']}")
                 statuses[row["status"]] = statuses.get(row["status"], 0) + 1
                 trials.append(trial["id"])
                 state = client.get("/api/controller").json()
