@@ -19,6 +19,7 @@ controller has generated energy: flagged (and reported), not acted on.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -150,14 +151,25 @@ class Safety:
         self.v_ref: Value = xp.full(batch, 0.0)
         self.energy_j: Value = xp.full(batch, 0.0)
         self.reasons: list[str] = ["" for _ in range(batch)]
+        self._writing = threading.Lock()  # latch / reset from the loop and the channel thread
 
     def _rows(self, rows: np.ndarray | slice | int) -> list[int]:
         return [int(r) for r in np.atleast_1d(np.arange(self.batch)[rows])]
 
+    def _latched_copy(self) -> Bits:
+        """A copy of `latched` to change and then assign whole: `step` reads the reference
+        once per cycle, so a latch from the channel thread never changes the state a command
+        is being computed from (copy on write; the writers hold `_writing`)."""
+        latched = self.latched
+        return latched if self.xp.scalar else latched.copy()  # type: ignore[union-attr]
+
     def _latch(self, rows: np.ndarray | slice | int, flag: int, reason: str) -> None:
-        for r in self._rows(rows):
-            self.latched = self.xp.put(self.latched, r, self.xp.get(self.latched, r) | flag)
-            self.reasons[r] = reason
+        with self._writing:
+            latched = self._latched_copy()
+            for r in self._rows(rows):
+                latched = self.xp.put(latched, r, self.xp.get(latched, r) | flag)
+                self.reasons[r] = reason
+            self.latched = latched
 
     def estop(self, rows: np.ndarray | slice | int = slice(None), reason: str = "e-stop") -> None:
         """Latch an emergency stop: v_ref is 0 from the next `step` until `reset`."""
@@ -169,9 +181,12 @@ class Safety:
 
     def reset(self, rows: np.ndarray | slice | int = slice(None)) -> None:
         """Clear latched stops (explicit operator command)."""
-        for r in self._rows(rows):
-            self.latched = self.xp.put(self.latched, r, 0)
-            self.v_ref = self.xp.put(self.v_ref, r, 0.0)
+        with self._writing:
+            latched = self._latched_copy()
+            for r in self._rows(rows):
+                latched = self.xp.put(latched, r, 0)
+                self.v_ref = self.xp.put(self.v_ref, r, 0.0)
+            self.latched = latched
 
     def reset_energy(self, rows: np.ndarray | slice | int = slice(None)) -> None:
         for r in self._rows(rows):
@@ -195,6 +210,10 @@ class Safety:
         over = xp.maximum(xp.abs(f_int), xp.abs(f_h)) > lim.f_max_n
         if not xp.all(finite) or xp.any(over):
             self._trip(finite, over)
+        # Read once: the channel thread may latch an e-stop while this runs; the command and
+        # the flags recorded with it must come from the same latched state (it then acts
+        # from the next step).
+        latched = self.latched
         cmd = xp.where(finite, v_adm, 0.0)
         vmax = lim.v_max_mps
         clamped = xp.abs(cmd) > vmax
@@ -210,14 +229,14 @@ class Safety:
         limited = (cmd < lo) | (cmd > hi)
         cmd = xp.minimum(xp.maximum(cmd, lo), hi)
         out = ((x >= lim.x_max_m) & (cmd > 0)) | ((x <= lim.x_min_m) & (cmd < 0))
-        stopped = (self.latched & _STOP) != 0
+        stopped = (latched & _STOP) != 0
         self.v_ref = xp.where(out | stopped, 0.0, cmd)
         # Energy into the port; non-finite rows add nothing (and raise no warning).
         self.energy_j = (
             self.energy_j + xp.where(finite, f_int, 0.0) * xp.where(finite, v, 0.0) * self.dt
         )
         self.flags = (
-            self.latched
+            latched
             | clamped * _VELOCITY
             | limited * _ACCELERATION
             | out * _WORKSPACE

@@ -211,3 +211,44 @@ def test_depth_limit_blocks_motion_further_in_and_backs_out_past_it(
     assert float(out[0]) == pytest.approx(v_ref)
     assert (F.DEPTH_LIMIT in SafetyFlag(int(s.flags[0]))) == flagged
     assert not s.latched[0]  # not a latched stop: it holds while the depth is past the limit
+
+
+@pytest.mark.parametrize("at", ["minimum", "where"])
+@pytest.mark.parametrize("xp", ["vector", "scalar"])
+def test_an_estop_latched_mid_step_keeps_the_record_consistent(xp: str, at: str) -> None:
+    """The channel thread latches an e-stop while the loop's `step` runs: early in it (the
+    velocity clamp's `minimum`) or after the command is final (the energy's third `where`).
+    The cycle's command and its recorded flags must agree: never ESTOP with a moving
+    command (the clean-clone run caught such a record); from the next step, 0 with ESTOP."""
+    from controller.xp import SCALAR, VECTOR
+
+    base = VECTOR if xp == "vector" else SCALAR
+    calls = {"n": 0, "armed": False}
+
+    class LatchOnce(type(base)):  # type: ignore[misc]
+        def _maybe(self, name: str) -> None:
+            if calls["armed"] and name == at:
+                calls["n"] += 1
+                if at == "minimum" or calls["n"] == 3:
+                    calls["armed"] = False
+                    s.estop(0, reason="operator button")  # what the channel thread does
+
+        def minimum(self, a: object, b: object) -> object:
+            self._maybe("minimum")
+            return super().minimum(a, b)
+
+        def where(self, c: object, a: object, b: object) -> object:
+            self._maybe("where")
+            return super().where(c, a, b)
+
+    s = Safety(1, RATE, FREE, xp=LatchOnce())
+    args = (0.2, 0.1, 0.0, 0.0, 0.0)
+    vals = [np.array([a]) for a in args] if xp == "vector" else list(args)
+    s.step(*vals)
+    calls["armed"] = True
+    out = float(np.atleast_1d(s.step(*vals))[0])
+    flags = int(np.atleast_1d(s.flags)[0])
+    assert not calls["armed"]  # the latch did happen inside the step
+    assert (out == 0.0) == bool(flags & F.ESTOP), (out, flags)
+    out = float(np.atleast_1d(s.step(*vals))[0])
+    assert out == 0.0 and int(np.atleast_1d(s.flags)[0]) & F.ESTOP
