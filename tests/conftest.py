@@ -53,6 +53,20 @@ def _browser_watchdog(request: pytest.FixtureRequest) -> Iterator[None]:
 
 
 @pytest.fixture
+def browser() -> Iterator[object]:
+    """Debian's Chromium through Playwright (phrilab.browser.chromium) for one test; skipped
+    where it is not installed."""
+    import shutil
+
+    from phrilab.browser import chromium
+
+    if shutil.which("chromium") is None:
+        pytest.skip("Debian's chromium is not installed (scripts/system-deps.sh)")
+    with chromium() as b:
+        yield b
+
+
+@pytest.fixture
 def clean_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
     """No PHRILAB_* variables and an empty working directory (no stray .env): the settings
     are the defaults and what the test sets."""

@@ -9,11 +9,9 @@ Screenshots of every page at 1366x768 land in artifacts/screenshots/ for a revie
 from __future__ import annotations
 
 import json
-import shutil
 import signal
 import sqlite3
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +19,6 @@ import pytest
 from processes import wait_for
 
 from analysis.metrics import METRIC_KEYS
-from phrilab.browser import chromium
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -29,14 +26,6 @@ SHOTS = Path(__file__).resolve().parent.parent / "artifacts" / "screenshots"
 VIEWPORT = {"width": 1366, "height": 768}
 TIME_SCALE = "2"
 """Simulation speed: a trial takes a few seconds (room to abort one while it runs)."""
-
-
-@pytest.fixture
-def browser() -> Iterator[Any]:
-    if shutil.which("chromium") is None:
-        pytest.skip("Debian's chromium is not installed (scripts/system-deps.sh)")
-    with chromium() as b:
-        yield b
 
 
 @pytest.fixture

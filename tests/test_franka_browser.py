@@ -11,7 +11,6 @@ Screenshots land in artifacts/screenshots/ (franka-*.png)."""
 from __future__ import annotations
 
 import multiprocessing
-import shutil
 import threading
 import time
 from collections.abc import Iterator
@@ -24,7 +23,6 @@ from benchmarks.franka_sim import FrankaSim
 from controller.drivers.netft_emulator import NetFTEmulator
 from controller.stream import StreamError, StreamReader, stream_name
 from controller.wire import PHASE
-from phrilab.browser import chromium
 
 pytestmark = [pytest.mark.browser, pytest.mark.franka, pytest.mark.slow]
 
@@ -95,14 +93,6 @@ class Participant:
             self._thread.join()
         for box in self.boxes:
             box.stop()
-
-
-@pytest.fixture
-def browser() -> Iterator[Any]:
-    if shutil.which("chromium") is None:
-        pytest.skip("Debian's chromium is not installed (scripts/system-deps.sh)")
-    with chromium() as b:
-        yield b
 
 
 @pytest.fixture

@@ -9,15 +9,12 @@ Screenshot: artifacts/screenshots/live-proxy.png."""
 
 from __future__ import annotations
 
-import shutil
 import socket
 from pathlib import Path
 from typing import Any
 
 import pytest
 from processes import start_session, wait_for
-
-from phrilab.browser import chromium
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -37,14 +34,6 @@ _OPEN_WS_JS = """url => new Promise(done => {
     ws.onopen = () => { done("open"); ws.close(); };
     ws.onclose = e => done(String(e.code));
 })"""
-
-
-@pytest.fixture
-def browser() -> Any:
-    if shutil.which("chromium") is None:
-        pytest.skip("Debian's chromium is not installed (scripts/system-deps.sh)")
-    with chromium() as b:
-        yield b
 
 
 def test_the_live_view_through_the_proxy_in_a_browser(browser: Any, serve_process: Any) -> None:

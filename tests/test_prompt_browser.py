@@ -6,17 +6,15 @@ Screenshots go to artifacts/screenshots/."""
 from __future__ import annotations
 
 import re
-import shutil
 import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from controller.wire import SafetyFlag, TrialPhase
-from phrilab.browser import chromium
 from server.prompts import ControllerState, PromptInputs, prompt_for
 
 SCREENSHOTS = Path(__file__).resolve().parent.parent / "artifacts" / "screenshots"
@@ -135,14 +133,6 @@ def contrast(fg: str, bg: str) -> float:
 def test_contrast_oracle() -> None:
     assert contrast("rgb(0, 0, 0)", "rgb(255, 255, 255)") == pytest.approx(21.0)
     assert contrast("rgb(119, 119, 119)", "rgb(255, 255, 255)") == pytest.approx(4.48, abs=0.01)
-
-
-@pytest.fixture
-def browser() -> Iterator[Any]:
-    if shutil.which("chromium") is None:
-        pytest.skip("Debian's chromium is not installed (scripts/system-deps.sh)")
-    with chromium() as b:
-        yield b
 
 
 def applied(page: Any) -> list[dict[str, Any]]:

@@ -9,29 +9,17 @@ Screenshots land in artifacts/screenshots/ (trust-*.png)."""
 
 from __future__ import annotations
 
-import shutil
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from processes import start_session
 
-from phrilab.browser import chromium
-
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 SHOTS = Path(__file__).resolve().parent.parent / "artifacts" / "screenshots"
 VIEWPORT = {"width": 1366, "height": 768}
-
-
-@pytest.fixture
-def browser() -> Iterator[Any]:
-    if shutil.which("chromium") is None:
-        pytest.skip("Debian's chromium is not installed (scripts/system-deps.sh)")
-    with chromium() as b:
-        yield b
 
 
 def shot(page: Any, name: str) -> None:
